@@ -1,0 +1,1 @@
+"""Backbone adapters (shipped as ``spatiallm_rgbb.adapters``)."""

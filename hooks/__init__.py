@@ -1,0 +1,1 @@
+"""Hook objects (shipped as ``spatiallm_rgbb.hooks``)."""

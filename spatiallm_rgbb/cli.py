@@ -1,0 +1,1 @@
+"""Console entry point ``spatiallm-rgbb <command>``."""
