@@ -1,1 +1,26 @@
-"""Backbone adapters (shipped as ``spatiallm_rgbb.adapters``)."""
+"""Backbone adapters (shipped as ``spatiallm_rgbb.adapters``) and their registry.
+
+Detection order is registration order: ``sonata``, ``utonia``, then the generic ``stem_path`` fallback.
+"""
+
+from .base import BackboneAdapter, resolve_path
+from .registry import build_backbone, detect_adapter, get_adapter, register_adapter, registered_adapters
+from . import sonata as _sonata  # noqa: F401  (registers "sonata")
+from . import utonia as _utonia  # noqa: F401  (registers "utonia")
+from . import generic as _generic  # noqa: F401  (registers "stem_path", the fallback)
+from .sonata import SonataAdapter
+from .generic import StemPathAdapter
+from .utonia import UtoniaAdapter
+
+__all__ = [
+    "BackboneAdapter",
+    "SonataAdapter",
+    "StemPathAdapter",
+    "UtoniaAdapter",
+    "build_backbone",
+    "detect_adapter",
+    "get_adapter",
+    "register_adapter",
+    "registered_adapters",
+    "resolve_path",
+]

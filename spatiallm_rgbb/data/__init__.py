@@ -1,0 +1,45 @@
+"""Semantic sources and the input pipeline: from what users have to the host's ``point_clouds`` rows.
+
+Modules (one job each):
+
+* :mod:`.groups`: class names / ids / instance ids -> the four groups; precedence specs;
+* :mod:`.oracle`: oracle groups from a metric SpatialLM layout;
+* :mod:`.lift`: groups lifted from 2D masks through aligned point maps, views fused on a voxel grid;
+* :mod:`.target`: click / target-only inputs;
+* :mod:`.controls`: the paper's controls (random code, perturbation, intensity, support switches);
+* :mod:`.voxel`: the per-voxel group rule shared by fusion, cleanup and grid sampling;
+* :mod:`.preprocess`: SpatialLM-compatible preprocessing carrying the code through voxelization;
+* :mod:`.ply`: PLY read / write with open3d and SpatialLM's cleanup keeping labels;
+* :mod:`.preview`: PNG preview (top + oblique view);
+* :mod:`.colorize`: the ``spatiallm-rgbb colorize`` command;
+* :mod:`.tiny_scene`: a tiny synthetic room for examples and tests.
+
+Nothing here imports open3d or matplotlib at import time.
+"""
+
+from .controls import perturb_groups, random_code, scale_intensity, switch_groups, switch_instances
+from .groups import (
+    DEFAULT_PRECEDENCE,
+    build_label_map,
+    default_label_map,
+    ids_to_groups,
+    labels_to_groups,
+    load_label_map,
+    names_to_groups,
+    normalize_class_name,
+    parse_precedence,
+)
+from .lift import LiftResult, View, lift_views
+from .oracle import OracleResult, oracle_from_text, oracle_groups, oracle_labels
+from .preprocess import DEFAULT_NUM_BINS, Preprocessed, grid_size_for, preprocess_point_cloud
+from .target import target_groups_from_indices, target_groups_from_pixel_index, target_groups_from_point_map
+
+__all__ = [
+    "perturb_groups", "random_code", "scale_intensity", "switch_groups", "switch_instances",
+    "DEFAULT_PRECEDENCE", "build_label_map", "default_label_map", "ids_to_groups", "labels_to_groups",
+    "load_label_map", "names_to_groups", "normalize_class_name", "parse_precedence",
+    "LiftResult", "View", "lift_views",
+    "OracleResult", "oracle_from_text", "oracle_groups", "oracle_labels",
+    "DEFAULT_NUM_BINS", "Preprocessed", "grid_size_for", "preprocess_point_cloud",
+    "target_groups_from_indices", "target_groups_from_pixel_index", "target_groups_from_point_map",
+]

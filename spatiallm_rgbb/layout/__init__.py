@@ -1,0 +1,25 @@
+"""SpatialLM layout language: entities, text parse/serialize, discretization, category lists."""
+
+from .categories import ARKITSCENES_17, CATEGORY_SETS, LAYOUT_CLASSES, SPATIALLM_59, SPATIALLM_EVAL_20
+from .entities import (
+    NORMALIZATION_PRESET,
+    WORLD_SIZE,
+    Bbox,
+    Door,
+    Layout,
+    ParseWarning,
+    Wall,
+    Window,
+    box_corners,
+    discretize_value,
+    grid_size,
+    undiscretize_value,
+)
+from .text import LayoutParseWarning, layout_to_text, parse_layout
+
+__all__ = [
+    "ARKITSCENES_17", "CATEGORY_SETS", "LAYOUT_CLASSES", "SPATIALLM_59", "SPATIALLM_EVAL_20",
+    "NORMALIZATION_PRESET", "WORLD_SIZE", "Bbox", "Door", "Layout", "ParseWarning", "Wall", "Window",
+    "box_corners", "discretize_value", "grid_size", "undiscretize_value",
+    "LayoutParseWarning", "layout_to_text", "parse_layout",
+]

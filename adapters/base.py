@@ -1,0 +1,163 @@
+"""What the plugin needs to know about a point encoder, in one object.
+
+An adapter knows where a backbone's input stem is, how to run it on a subset of points, how to read its tokens
+(and which scene each token belongs to) and how to write shifted tokens back. The default implementation covers
+the Sonata / Utonia (PTv3) family: input dict ``{coord, grid_coord, feat, batch[, offset]}``, stem Linear at
+``embedding.stem.linear``, output either a token tensor (Sonata) or a point structure with ``feat`` and ``batch``
+(Utonia with ``enc_mode=True``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, Callable, List, Optional
+
+import torch
+from torch import nn
+
+
+def resolve_path(root: nn.Module, path: str) -> nn.Module:
+    """``root.get_submodule(path)`` with an error that says which part of the path is missing."""
+    module = root
+    for i, part in enumerate(path.split(".")):
+        if not hasattr(module, part):
+            have = [n for n, _ in module.named_children()]
+            raise AttributeError(
+                f"{type(root).__name__} has no submodule {'.'.join(path.split('.')[: i + 1])!r} "
+                f"(looking for {path!r}; {type(module).__name__} has children {have})"
+            )
+        module = getattr(module, part)
+    return module
+
+
+class BackboneAdapter:
+    """Structural knowledge about one family of point encoders (see the module docstring)."""
+
+    name: str = "base"
+    stem_path: str = "embedding.stem.linear"
+
+    # ------------------------------------------------------------------------------------------ detection
+    @classmethod
+    def matches(cls, backbone: nn.Module) -> bool:
+        """Whether this adapter recognises ``backbone`` (structure only; nothing is run)."""
+        return False
+
+    @classmethod
+    def has_stem(cls, backbone: nn.Module) -> bool:
+        try:
+            return isinstance(resolve_path(backbone, cls.stem_path), nn.Linear)
+        except AttributeError:
+            return False
+
+    # ------------------------------------------------------------------------------------------ the stem
+    def stem(self, backbone: nn.Module, path: Optional[str] = None) -> nn.Linear:
+        """The encoder's input Linear (n, in_channels) -> (n, stem width)."""
+        stem = resolve_path(backbone, path or self.stem_path)
+        if not isinstance(stem, nn.Linear):
+            raise TypeError(f"{path or self.stem_path} of {type(backbone).__name__} is a {type(stem).__name__}, not nn.Linear")
+        return stem
+
+    def final_stage(self, backbone: nn.Module) -> Optional[nn.Module]:
+        """The last encoder stage (its output holds the pooled tokens' ``batch``), if the backbone has ``enc``."""
+        enc = getattr(backbone, "enc", None)
+        if enc is None:
+            return None
+        children = list(enc.children())
+        return children[-1] if children else None
+
+    # ------------------------------------------------------------------------------------------ inputs
+    @staticmethod
+    def num_points(data: Mapping) -> int:
+        return int(data["feat"].shape[0])
+
+    def with_feat(self, data: Mapping, feat: torch.Tensor) -> dict:
+        """A new input dict (never the caller's, which some encoders copy) with ``feat`` replaced."""
+        new = dict(data)
+        new["feat"] = feat
+        return new
+
+    def scene_index(self, data: Mapping) -> torch.Tensor:
+        """(n,) long scene index of each input point (``batch``, else from ``offset``, else zeros)."""
+        n = self.num_points(data)
+        device = data["feat"].device
+        if data.get("batch") is not None:
+            return data["batch"].long()
+        if data.get("offset") is not None:
+            offset = data["offset"].long()
+            counts = torch.diff(offset, prepend=offset.new_zeros(1))
+            return torch.repeat_interleave(torch.arange(len(counts), device=device), counts)
+        return torch.zeros(n, dtype=torch.long, device=device)
+
+    def subset_input(self, data: Mapping, mask: torch.Tensor) -> dict:
+        """The input restricted to ``mask`` (n,) bool, as a one-scene call.
+
+        Every per-point tensor (first dim n) is indexed, ``offset`` is dropped (the encoder rebuilds it from
+        ``batch``), ``batch`` is reset to zeros and ``coord`` is kept (rotary embeddings use metric coordinates).
+        """
+        n = self.num_points(data)
+        out = {}
+        for key, value in data.items():
+            if key == "offset":
+                continue
+            if isinstance(value, torch.Tensor) and value.dim() > 0 and value.shape[0] == n:
+                out[key] = value[mask]
+            else:
+                out[key] = value
+        count = int(mask.sum())
+        out["batch"] = torch.zeros(count, dtype=torch.long, device=data["feat"].device)
+        return out
+
+    # ------------------------------------------------------------------------------------------ outputs
+    def token_features(self, output: Any) -> torch.Tensor:
+        """(n_tokens, C) token features of a backbone output."""
+        if isinstance(output, torch.Tensor):
+            return output
+        if isinstance(output, Mapping) and "feat" in output:
+            return output["feat"]
+        raise TypeError(
+            f"{type(self).__name__} cannot read tokens from a backbone output of type {type(output).__name__}: "
+            "expected a tensor (n_tokens, C) or a point structure with 'feat'"
+        )
+
+    def token_batch(self, output: Any, captured: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+        """(n_tokens,) scene index of each token, or None when the output cannot tell.
+
+        Args:
+            output: the backbone output.
+            captured: the ``batch`` of the final stage's output, captured by :meth:`attach` during the call.
+        """
+        if isinstance(output, Mapping) and output.get("batch") is not None:
+            return output["batch"].long()
+        feats = self.token_features(output)
+        if captured is not None and captured.shape[0] == feats.shape[0]:
+            return captured.long()
+        return None
+
+    def replace_features(self, output: Any, feats: torch.Tensor) -> Any:
+        """The backbone output with its token features replaced by ``feats`` (same shape)."""
+        if isinstance(output, torch.Tensor):
+            return feats
+        new = type(output)(output) if isinstance(output, dict) else dict(output)
+        new["feat"] = feats
+        sparse = new.get("sparse_conv_feat") if isinstance(new, Mapping) else None
+        if sparse is not None and hasattr(sparse, "replace_feature"):
+            new["sparse_conv_feat"] = sparse.replace_feature(feats)
+        return new
+
+    # ------------------------------------------------------------------------------------------ attach
+    def attach(self, backbone: nn.Module, capture: Callable[[torch.Tensor], None]) -> List[Any]:
+        """Register the read-only hooks this adapter needs; returns their handles.
+
+        The default captures the ``batch`` of the final encoder stage's output, so tensor-returning encoders
+        (Sonata) still tell which scene each token belongs to.
+        """
+        stage = self.final_stage(backbone)
+        if stage is None:
+            return []
+
+        def _capture(module, args, output):
+            if isinstance(output, Mapping) and output.get("batch") is not None:
+                capture(output["batch"])
+            return None
+
+        return [stage.register_forward_hook(_capture)]

@@ -1,0 +1,73 @@
+"""``RGBBConfig``: every knob of the RGBB adapter, saved as JSON beside the adapter weights."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, Dict
+
+
+@dataclass
+class RGBBConfig:
+    """Configuration of the RGBB adapter (feature hook, routed semantic shift, loss hook).
+
+    Attributes:
+        alpha: residual scale of the semantic shift, ``h' = h + alpha * sum_k w_k delta_k`` (fixed, not learned).
+        lambda_ratio: weight of ``KL(p_gt || p_hat)`` (auxiliary ratio head against the point-count ratio).
+        lambda_budget: weight of ``||w_bar - p_gt||^2`` (mean routing mass against the point-count ratio).
+        lambda_entropy: weight of the routing entropy ``H(w)``, *subtracted* from the loss (maximised).
+        eps: numerical stabiliser inside ``log(w + eps)`` of the entropy.
+        use_shift: build and apply the routed semantic shift; ``False`` keeps only the input code (the paper's
+            "raw + RGBB, no shift" variant) and adds no regularizers.
+        delta_hidden: hidden width of each per-group delta MLP ``phi_k``.
+        router_hidden: hidden width of the token router ``r``.
+        aux_hidden: hidden width of the auxiliary ratio head ``g``.
+        backbone_adapter: a registered adapter name (``spatiallm_rgbb.adapters.registered_adapters()``) or
+            ``"auto"`` to detect it from the backbone's structure.
+        backbone_attr: attribute of the host holding the point encoder (SpatialLM: ``point_backbone``).
+        projector_attr: attribute of the host holding the projector (SpatialLM: ``point_proj``).
+        stem_path: dotted path of the encoder's input Linear inside the backbone (Sonata / Utonia:
+            ``embedding.stem.linear``); ``None`` lets the adapter decide.
+    """
+
+    alpha: float = 0.1
+    lambda_ratio: float = 0.01
+    lambda_budget: float = 0.01
+    lambda_entropy: float = 0.001
+    eps: float = 1e-6
+    use_shift: bool = True
+    delta_hidden: int = 64
+    router_hidden: int = 128
+    aux_hidden: int = 32
+    backbone_adapter: str = "auto"
+    backbone_attr: str = "point_backbone"
+    projector_attr: str = "point_proj"
+    stem_path: Any = None
+    extra: Dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.alpha >= 0:
+            raise ValueError(f"alpha must be >= 0, got {self.alpha}")
+        for name in ("lambda_ratio", "lambda_budget", "lambda_entropy"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.eps > 0:
+            raise ValueError(f"eps must be > 0, got {self.eps}")
+        for name in ("delta_hidden", "router_hidden", "aux_hidden"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Dict[str, Any]) -> "RGBBConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown RGBBConfig fields {unknown}; known fields: {sorted(known)}")
+        return cls(**data)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)

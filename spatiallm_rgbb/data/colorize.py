@@ -1,0 +1,224 @@
+"""``spatiallm-rgbb colorize``: colour a point cloud with its RGBB code, from a layout or labels.
+
+Command line::
+
+    spatiallm-rgbb colorize --pcd scene.ply --layout scene.txt --out scene_rgbb.ply --png scene.png
+    spatiallm-rgbb colorize --pcd scene.ply --labels labels.npy --label_map map.json --out scene_rgbb.ply
+
+Steps: read the cloud (open3d); the groups come from the layout (oracle rules of
+:mod:`~spatiallm_rgbb.data.oracle`) or from per-point labels (a ``.npy`` or a PLY property, mapped
+by :mod:`~spatiallm_rgbb.data.groups`); optionally SpatialLM's cleanup (labels kept); the output PLY
+holds the points with colours = code * 255 and the group ids as property ``rgbb_group``; the PNG
+previews the grid-sampled cloud the model will see (host grid 32 m / num_bins, code carried by the
+voxel rule). Python: :func:`colorize`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from dataclasses import dataclass, field
+from typing import List, Mapping, Optional, Sequence, Union
+
+import numpy as np
+
+from ..codes import GROUP_NAMES
+from .groups import GroupLike, labels_to_groups, load_label_map, parse_precedence
+from .preprocess import DEFAULT_NUM_BINS, grid_size_for, nonfinite_rows, preprocess_point_cloud
+from .voxel import VOXEL_RULES
+
+
+@dataclass
+class ColorizeReport:
+    """What :func:`colorize` did.
+
+    Attributes:
+        num_points: points read.
+        num_written: points written (after dropping non-finite rows and the optional cleanup).
+        num_dropped_nonfinite: rows dropped for non-finite coordinates (only with drop_nonfinite).
+        point_counts: points written per group (other, furniture, wall, opening).
+        num_voxels: rows the model would get at num_bins.
+        voxel_counts: those rows per group.
+        out: the PLY written; png: the preview written (or None).
+        warnings: layout parse warnings and oracle notes.
+    """
+
+    num_points: int
+    num_written: int
+    num_dropped_nonfinite: int
+    point_counts: List[int]
+    num_voxels: int
+    voxel_counts: List[int]
+    out: str
+    png: Optional[str]
+    warnings: List[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        def fmt(c):
+            return ", ".join(f"{GROUP_NAMES[k]} {c[k]}" for k in (1, 2, 3, 0))
+        lines = [
+            f"read {self.num_points} points; wrote {self.num_written} to {self.out}",
+            f"  points per group: {fmt(self.point_counts)}",
+            f"  model input: {self.num_voxels} voxels ({fmt(self.voxel_counts)})",
+        ]
+        if self.num_dropped_nonfinite:
+            lines.append(f"  dropped {self.num_dropped_nonfinite} rows with non-finite coordinates")
+        if self.png:
+            lines.append(f"  preview: {self.png}")
+        return "\n".join(lines)
+
+
+def colorize(
+    pcd: str,
+    out: str,
+    layout: Optional[str] = None,
+    labels: Optional[str] = None,
+    label_property: Optional[str] = None,
+    label_map: Optional[Union[str, Mapping[str, GroupLike]]] = None,
+    png: Optional[str] = None,
+    num_bins: int = DEFAULT_NUM_BINS,
+    precedence: Union[str, Sequence[GroupLike], None] = None,
+    voxel_rule: str = "majority",
+    cleanup: bool = False,
+    drop_nonfinite: bool = False,
+    groups_out: Optional[str] = None,
+) -> ColorizeReport:
+    """Colour ``pcd`` by its RGBB code and write ``out`` (and ``png``); see the module docstring.
+
+    Args:
+        pcd: input point cloud (PLY; colours 0..255).
+        out: output PLY (colours = code * 255, property ``rgbb_group``).
+        layout: SpatialLM layout text in metres (the oracle source), or
+        labels: a side ``.npy`` of per-point labels, or
+        label_property: a per-point PLY property holding labels.
+        label_map: a JSON file path or a mapping {class name or id -> group or class name}; the
+            string ``"groups"`` means integer labels already are group ids.
+        png: optional preview PNG.
+        num_bins: host num_bins (grid 32 m / num_bins) for the cleanup voxel and the preview.
+        precedence: overlap / tie precedence, highest first (``"opening,furniture,wall"``).
+        voxel_rule: how a voxel's code is chosen: majority (default), precedence, kept.
+        cleanup: apply SpatialLM's cleanup (voxel downsample at the grid size + outlier removal) first.
+        drop_nonfinite: drop and count rows with non-finite coordinates instead of failing.
+        groups_out: optional ``.npy`` of the written points' group ids.
+    """
+    from .ply import cleanup as do_cleanup
+    from .ply import read_point_cloud, write_point_cloud
+
+    sources = [x is not None for x in (layout, labels, label_property)]
+    if sum(sources) != 1:
+        raise ValueError("give exactly one semantic source: --layout, --labels or --label_property")
+    prec = parse_precedence(precedence)
+    cloud = read_point_cloud(pcd, label_property=label_property, labels_path=labels)
+    pts, colors, labs = cloud.points, cloud.colors_or_black, cloud.labels
+    n = pts.shape[0]
+    bad = nonfinite_rows(pts)
+    n_bad = int(bad.sum())
+    if n_bad:
+        if not drop_nonfinite:
+            raise ValueError(
+                f"{pcd}: {n_bad} of {n} points have non-finite coordinates (first at row "
+                f"{int(np.flatnonzero(bad)[0])}); pass --drop_nonfinite to drop and count them"
+            )
+        pts, colors = pts[~bad], colors[~bad]
+        labs = None if labs is None else labs[~bad]
+        if pts.shape[0] == 0:
+            raise ValueError(f"{pcd}: all {n} points have non-finite coordinates")
+
+    notes: List[str] = []
+    if layout is not None:
+        from .oracle import oracle_from_text
+
+        with open(layout, "r", encoding="utf-8") as f:
+            text = f.read()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = oracle_from_text(pts, text, source=layout, precedence=prec)
+        groups = res.groups
+        notes.extend(res.warnings)
+    else:
+        lm = load_label_map(label_map) if isinstance(label_map, str) and label_map != "groups" else label_map
+        groups = labels_to_groups(labs, lm, num_points=pts.shape[0], where=labels or f"{pcd}:{label_property}")
+
+    if cleanup:
+        cr = do_cleanup(pts, grid_size_for(num_bins), colors=colors, groups=groups, precedence=prec, where=pcd)
+        pts, colors, groups = cr.points, cr.colors, cr.groups
+
+    write_point_cloud(out, pts, groups=groups)
+    if groups_out:
+        np.save(groups_out, groups.astype(np.int64))
+    pre = preprocess_point_cloud(pts, colors, groups=groups, num_bins=num_bins, rule=voxel_rule,
+                                 precedence=prec, where=pcd)
+    if png:
+        from .preview import render_preprocessed
+
+        render_preprocessed(png, pre, title=f"{pcd}: RGBB input at num_bins={num_bins}")
+    return ColorizeReport(
+        num_points=n,
+        num_written=int(pts.shape[0]),
+        num_dropped_nonfinite=n_bad,
+        point_counts=[int(x) for x in np.bincount(groups, minlength=4)],
+        num_voxels=int(pre.point_cloud.shape[0]),
+        voxel_counts=[int(x) for x in np.bincount(pre.groups, minlength=4)],
+        out=str(out),
+        png=png,
+        warnings=notes,
+    )
+
+
+def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``colorize`` options to a parser."""
+    p.add_argument("--pcd", required=True, help="input point cloud (PLY)")
+    p.add_argument("--out", required=True, help="output PLY: colours = RGBB code * 255, property rgbb_group")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--layout", help="SpatialLM layout .txt in metres (oracle source)")
+    src.add_argument("--labels", help="per-point labels .npy (class names or integer ids)")
+    src.add_argument("--label_property", help="per-point label property of the PLY")
+    p.add_argument("--label_map", help="JSON {class name or id: group or class name}, or 'groups'")
+    p.add_argument("--png", help="preview PNG of the model's input (top + oblique view)")
+    p.add_argument("--num_bins", type=int, default=DEFAULT_NUM_BINS, help="host num_bins (grid 32 m / num_bins)")
+    p.add_argument("--precedence", default="opening,furniture,wall",
+                   help="overlap / tie precedence, highest first (default opening,furniture,wall)")
+    p.add_argument("--voxel_rule", default="majority", choices=VOXEL_RULES, help="voxel code rule")
+    p.add_argument("--cleanup", action="store_true", help="apply SpatialLM's cleanup first (labels kept)")
+    p.add_argument("--drop_nonfinite", action="store_true", help="drop and count non-finite rows")
+    p.add_argument("--groups_out", help="also save the written points' group ids as .npy")
+    return p
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the ``colorize`` subcommand to an argparse subparsers object; dispatch with :func:`run`."""
+    p = subparsers.add_parser("colorize", help="colour a point cloud with its RGBB code (from a layout or labels)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``colorize`` from parsed arguments; prints a summary; returns 0, or 2 on bad input."""
+    try:
+        rep = colorize(
+            pcd=args.pcd, out=args.out, layout=args.layout, labels=args.labels,
+            label_property=args.label_property, label_map=args.label_map, png=args.png,
+            num_bins=args.num_bins, precedence=args.precedence, voxel_rule=args.voxel_rule,
+            cleanup=args.cleanup, drop_nonfinite=args.drop_nonfinite, groups_out=args.groups_out,
+        )
+    except (ValueError, FileNotFoundError, OSError) as e:
+        print(f"spatiallm-rgbb colorize: error: {e}", file=sys.stderr)
+        return 2
+    for w in rep.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(rep.summary())
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Standalone entry: ``python -m spatiallm_rgbb.data.colorize ...``."""
+    p = add_arguments(argparse.ArgumentParser(prog="spatiallm-rgbb colorize", description=__doc__,
+                                              formatter_class=argparse.RawDescriptionHelpFormatter))
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,67 @@
+"""``RGBBAdapterModule``: the plugin's parameters, registered on the host as ``rgbb``.
+
+Parameter names (``rgbb.code_stem.weight``, ``rgbb.shift.deltas.*``, ``rgbb.shift.router.*``,
+``rgbb.shift.ratio_head.*``) contain none of the substrings SpatialLM's freezing recipes match on
+(``model``, ``point_backbone``, ``lm_head``), so freezing the host's towers never freezes the plugin.
+"""
+
+from __future__ import annotations
+
+from typing import Any, List, Optional
+
+import torch
+from torch import nn
+
+from .codes import NUM_CODE_CHANNELS
+from .config import RGBBConfig
+from .shift import SemanticShift
+from .hooks.state import RGBBRuntime
+
+PLUGIN_ATTR = "rgbb"
+FORBIDDEN_SUBSTRINGS = ("model", "point_backbone", "lm_head")
+
+
+class RGBBAdapterModule(nn.Module):
+    """The stem's 3 code columns and the routed semantic shift.
+
+    Args:
+        config: the adapter configuration.
+        stem_width: output width of the backbone's stem Linear (Sonata: ``enc_channels[0]``).
+        token_width: width C of the encoder tokens the projector takes.
+        base_in_channels: the stem's input width without the code (SpatialLM: 6 = xyz + rgb).
+        adapter_name: the registered backbone adapter in use.
+    """
+
+    def __init__(self, config: RGBBConfig, stem_width: int, token_width: int, base_in_channels: int, adapter_name: str):
+        super().__init__()
+        self.config = config
+        self.stem_width = int(stem_width)
+        self.token_width = int(token_width)
+        self.base_in_channels = int(base_in_channels)
+        self.adapter_name = adapter_name
+        self.code_stem = nn.Linear(NUM_CODE_CHANNELS, self.stem_width, bias=False)
+        nn.init.zeros_(self.code_stem.weight)
+        self.shift: Optional[SemanticShift] = (
+            SemanticShift(
+                self.token_width,
+                alpha=config.alpha,
+                delta_hidden=config.delta_hidden,
+                router_hidden=config.router_hidden,
+                aux_hidden=config.aux_hidden,
+            )
+            if config.use_shift
+            else None
+        )
+        self.runtime = RGBBRuntime()
+        self.handles: List[Any] = []
+
+    def ensure_float32(self) -> None:
+        """Bring the plugin back to float32 after a ``model.to(bfloat16)`` (the host does so for its backbone)."""
+        if self.code_stem.weight.dtype != torch.float32:
+            self.to(torch.float32)
+
+    def extra_repr(self) -> str:
+        return (
+            f"adapter={self.adapter_name!r}, base_in_channels={self.base_in_channels}, stem_width={self.stem_width}, "
+            f"token_width={self.token_width}, shift={'on' if self.shift is not None else 'off'}"
+        )

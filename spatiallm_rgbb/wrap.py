@@ -1,0 +1,188 @@
+"""The single entry point: ``wrap`` a loaded SpatialLM-style host in place, ``unwrap`` it back.
+
+``wrap`` registers the plugin module as ``host.rgbb`` and attaches, symmetrically removable:
+
+1. :class:`~spatiallm_rgbb.hooks.feature.CodeInputHook` - forward pre-hook on the backbone;
+2. :class:`~spatiallm_rgbb.hooks.feature.StemCodeHook` - forward hook on the backbone's stem Linear;
+3. :class:`~spatiallm_rgbb.hooks.shift.SemanticShiftHook` - forward hook on the backbone (first in line);
+4. the adapter's read-only capture hook on the final encoder stage;
+5. :class:`~spatiallm_rgbb.hooks.loss.RegularizerLossHook` - forward pre-hook and forward hook on the host.
+
+Nothing of the host is replaced or resized: ``unwrap`` removes every hook and the ``rgbb`` module and leaves the
+state dict exactly as it was.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Dict, Optional, Union
+
+import torch
+from torch import nn
+
+from .adapters import detect_adapter, get_adapter
+from .config import RGBBConfig
+from .hooks.feature import CodeInputHook, StemCodeHook
+from .hooks.loss import RegularizerLossHook
+from .hooks.shift import SemanticShiftHook
+from .module import FORBIDDEN_SUBSTRINGS, PLUGIN_ATTR, RGBBAdapterModule
+
+
+def _host_part(model: nn.Module, attr: str, what: str) -> nn.Module:
+    part = getattr(model, attr, None)
+    if not isinstance(part, nn.Module):
+        raise AttributeError(
+            f"{type(model).__name__} has no {what} module at attribute {attr!r} (got {type(part).__name__}); set "
+            f"RGBBConfig({'backbone_attr' if what == 'point encoder' else 'projector_attr'}=...) to the attribute your host uses"
+        )
+    return part
+
+
+def projector_in_features(projector: nn.Module) -> int:
+    """Input width C of the projector: a Linear's ``in_features``, or the first Linear of a Sequential."""
+    if isinstance(projector, nn.Linear):
+        return projector.in_features
+    for layer in projector.modules():
+        if isinstance(layer, nn.Linear):
+            return layer.in_features
+    raise TypeError(f"cannot find the input width of the projector {type(projector).__name__}: it holds no nn.Linear")
+
+
+def is_wrapped(model: nn.Module) -> bool:
+    """Whether ``model`` carries an RGBB adapter."""
+    return isinstance(getattr(model, PLUGIN_ATTR, None), RGBBAdapterModule)
+
+
+def get_plugin(model: nn.Module) -> RGBBAdapterModule:
+    """The ``rgbb`` module of a wrapped model (also through a PEFT or DDP wrapper)."""
+    for candidate in _unwrap_containers(model):
+        if is_wrapped(candidate):
+            return getattr(candidate, PLUGIN_ATTR)
+    raise ValueError(f"{type(model).__name__} is not wrapped with spatiallm_rgbb.wrap")
+
+
+def _unwrap_containers(model: nn.Module):
+    """The model, then what DDP (``.module``) and PEFT (``.base_model.model``) wrap, depth first."""
+    seen = []
+    stack = [model]
+    while stack:
+        m = stack.pop()
+        if m is None or any(m is s for s in seen):
+            continue
+        seen.append(m)
+        yield m
+        stack.extend(
+            c for c in (getattr(m, "module", None), getattr(getattr(m, "base_model", None), "model", None))
+            if isinstance(c, nn.Module)
+        )
+
+
+def wrap(
+    model: nn.Module,
+    config: Optional[RGBBConfig] = None,
+    adapter: Optional[Union[str, os.PathLike]] = None,
+) -> nn.Module:
+    """Add the RGBB adapter to a loaded host, in place; returns the same object.
+
+    Args:
+        model: a SpatialLM-style causal LM with a point encoder and a projector (see ``RGBBConfig``).
+        config: the adapter configuration (default ``RGBBConfig()``); not allowed together with ``adapter``.
+        adapter: a directory written by :func:`spatiallm_rgbb.save_adapter` to restore (config and weights).
+
+    Raises:
+        ValueError: the model is already wrapped, or the saved adapter does not fit this host.
+    """
+    if is_wrapped(model):
+        raise ValueError(
+            f"{type(model).__name__} is already wrapped with spatiallm_rgbb; call spatiallm_rgbb.unwrap(model) first"
+        )
+    saved = None
+    if adapter is not None:
+        if config is not None:
+            raise ValueError("pass either config= or adapter= (the saved adapter carries its own config), not both")
+        from .adapter_io import read_adapter
+
+        saved = read_adapter(adapter)
+        config = saved.config
+    config = config or RGBBConfig()
+
+    plugin = attach(model, config)
+    if saved is not None:
+        try:
+            saved.load_into(model, plugin)
+        except Exception:
+            unwrap(model)
+            raise
+    return model
+
+
+def attach(model: nn.Module, config: RGBBConfig) -> RGBBAdapterModule:
+    """Build the plugin module for ``model`` and register it with its hooks (the body of :func:`wrap`)."""
+    backbone = _host_part(model, config.backbone_attr, "point encoder")
+    projector = _host_part(model, config.projector_attr, "projector")
+    adapter = detect_adapter(backbone) if config.backbone_adapter == "auto" else get_adapter(config.backbone_adapter)
+    stem = adapter.stem(backbone, config.stem_path)
+    token_width = projector_in_features(projector)
+
+    plugin = RGBBAdapterModule(
+        config,
+        stem_width=stem.out_features,
+        token_width=token_width,
+        base_in_channels=stem.in_features,
+        adapter_name=adapter.name,
+    ).to(device=stem.weight.device, dtype=torch.float32)
+    for name, _ in plugin.named_parameters(prefix=PLUGIN_ATTR):
+        bad = [s for s in FORBIDDEN_SUBSTRINGS if s in name]
+        if bad:  # a guard for future edits: freezing recipes would silently freeze this parameter
+            raise AssertionError(f"plugin parameter {name!r} contains {bad}, which host freezing recipes match")
+    model.add_module(PLUGIN_ATTR, plugin)
+
+    runtime = plugin.runtime
+    handles = plugin.handles
+    handles.append(backbone.register_forward_pre_hook(CodeInputHook(adapter, runtime, stem.in_features, plugin)))
+    handles.append(stem.register_forward_hook(StemCodeHook(runtime, plugin)))
+    if plugin.shift is not None:
+        handles.append(backbone.register_forward_hook(SemanticShiftHook(adapter, runtime, plugin.shift), prepend=True))
+    else:
+        handles.append(backbone.register_forward_hook(_FramePopHook(runtime), prepend=True))
+    handles.extend(adapter.attach(backbone, runtime.capture_stage_batch))
+    loss_hook = RegularizerLossHook(runtime, config, model)
+    handles.append(model.register_forward_pre_hook(loss_hook.before, with_kwargs=True))
+    handles.append(model.register_forward_hook(loss_hook.after, with_kwargs=True))
+    return plugin
+
+
+class _FramePopHook:
+    """With the shift off, only pop the call frame the input hook pushed."""
+
+    def __init__(self, runtime):
+        self.runtime = runtime
+
+    def __call__(self, module, args, output):
+        if self.runtime.frames:
+            self.runtime.frames.pop()
+        return None
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    """Remove every hook and module ``wrap`` added; the host's state dict is again exactly the original."""
+    if not is_wrapped(model):
+        raise ValueError(f"{type(model).__name__} is not wrapped with spatiallm_rgbb")
+    plugin: RGBBAdapterModule = getattr(model, PLUGIN_ATTR)
+    for handle in plugin.handles:
+        handle.remove()
+    plugin.handles.clear()
+    plugin.runtime.frames.clear()
+    plugin.runtime.scene_stats.clear()
+    delattr(model, PLUGIN_ATTR)
+    return model
+
+
+def last_loss_terms(model: nn.Module) -> Dict[str, Any]:
+    """The loss terms of the last training forward, detached.
+
+    Keys: ``loss`` (total), ``loss_ar`` (the host's own loss), ``loss_ratio``, ``loss_budget``, ``entropy``,
+    ``routing_mass`` (3,) mean router weight per group (furniture, wall, opening), ``scenes``,
+    ``foreground_scenes``. Empty before the first forward with labels.
+    """
+    return dict(get_plugin(model).runtime.last_terms)
