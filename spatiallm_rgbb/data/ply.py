@@ -5,7 +5,9 @@
   (``open3d.t.io.read_point_cloud``), which keeps custom PLY properties (the legacy
   ``PointCloud`` drops them) and returns uchar colours as they are stored. Float colours in [0, 1]
   are scaled by 255 and rounded (SpatialLM truncates ``colors * 255`` instead, which turns a stored
-  200 into 199; rounding keeps stored values exact).
+  200 into 199; rounding keeps stored values exact). A PLY's header is checked against its body
+  first (:func:`check_ply`): open3d returns uninitialized memory as points, with only a printed
+  warning, when a body is malformed or truncated.
 * :func:`cleanup` does what SpatialLM's ``cleanup_pcd`` does -- a voxel downsample (open3d's grid:
   voxel ``floor((p - (min - voxel_size / 2)) / voxel_size)``, points and colours averaged per voxel)
   then statistical outlier removal (open3d's, ``num_nb`` neighbours, ``std_ratio``) -- while keeping
@@ -100,6 +102,89 @@ def load_labels(path: PathLike, num_points: Optional[int] = None) -> np.ndarray:
     return arr
 
 
+_PLY_SIZES = {
+    "char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+    "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
+}
+
+
+def check_ply(path: PathLike) -> int:
+    """Check a PLY file's header against its body; return the declared vertex count.
+
+    open3d's readers print a warning and still return a cloud of the declared size filled with
+    uninitialized memory when a PLY body is malformed or truncated; this check turns that into an
+    error. Binary files: the body must hold at least (vertices x vertex row size) bytes (when the
+    vertex element comes first and has no list properties). ASCII files: the first ``N`` body lines
+    must each hold one number per vertex property.
+
+    Raises:
+        ValueError: not a PLY, a malformed header, a truncated or unparsable body.
+    """
+    path = str(path)
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if not head.startswith(b"ply"):
+        raise ValueError(f"{path}: not a PLY file (no 'ply' magic)")
+    end = head.find(b"end_header")
+    if end < 0:
+        raise ValueError(f"{path}: PLY header has no 'end_header' in its first 64 KiB")
+    nl = head.find(b"\n", end)
+    body_start = (nl + 1) if nl >= 0 else len(head)
+    lines = head[:end].decode("latin-1").splitlines()
+    fmt, elements = None, []
+    for line in lines:
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "format" and len(tok) >= 2:
+            fmt = tok[1]
+        elif tok[0] == "element" and len(tok) >= 3:
+            try:
+                elements.append([tok[1], int(tok[2]), []])
+            except ValueError:
+                raise ValueError(f"{path}: bad PLY header line {line!r}") from None
+        elif tok[0] == "property" and elements:
+            elements[-1][2].append(tok[1:])
+    if fmt is None or not elements:
+        raise ValueError(f"{path}: PLY header lacks a format or an element line")
+    vertex = [e for e in elements if e[0] == "vertex"]
+    if not vertex:
+        raise ValueError(f"{path}: PLY header declares no vertex element")
+    n, props = vertex[0][1], vertex[0][2]
+    first = elements[0][0] == "vertex"
+    scalar = all(p and p[0] != "list" for p in props)
+    if fmt.startswith("binary"):
+        if first and scalar:
+            try:
+                row = sum(_PLY_SIZES[p[0]] for p in props)
+            except KeyError as e:
+                raise ValueError(f"{path}: unknown PLY property type {e.args[0]!r}") from None
+            have = os.path.getsize(path) - body_start
+            if have < n * row:
+                raise ValueError(
+                    f"{path}: truncated PLY: the header declares {n} vertices of {row} bytes "
+                    f"({n * row} bytes) but the file holds {have} bytes after the header"
+                )
+    elif fmt == "ascii" and first and scalar:
+        with open(path, "rb") as f:
+            f.seek(body_start)
+            for i in range(n):
+                line = f.readline()
+                if not line:
+                    raise ValueError(f"{path}: truncated PLY: {i} vertex lines for {n} declared")
+                tok = line.split()
+                try:
+                    if len(tok) < len(props):
+                        raise ValueError
+                    [float(t) for t in tok[: len(props)]]
+                except ValueError:
+                    raise ValueError(
+                        f"{path}: vertex {i} (body line {i + 1}): expected {len(props)} numbers, got "
+                        f"{line.decode('latin-1').strip()!r}"
+                    ) from None
+    return n
+
+
 def read_point_cloud(
     path: PathLike,
     label_property: Optional[str] = None,
@@ -123,11 +208,14 @@ def read_point_cloud(
     path = str(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"point cloud file not found: {path}")
+    declared = check_ply(path) if path.lower().endswith(".ply") else None
     pc = o3d.t.io.read_point_cloud(path)
     props = tuple(pc.point)
     if "positions" not in props or pc.point["positions"].shape[0] == 0:
         raise ValueError(f"{path}: no points read (empty or unreadable point cloud)")
     pts = pc.point["positions"].numpy().astype(np.float64)
+    if declared is not None and pts.shape[0] != declared:
+        raise ValueError(f"{path}: open3d read {pts.shape[0]} points, the header declares {declared}")
     colors = colors_to_uint8(pc.point["colors"].numpy(), where=path) if "colors" in props else None
     labels = None
     if label_property is not None:

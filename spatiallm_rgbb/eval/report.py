@@ -103,7 +103,7 @@ def slice_lines(result: dict) -> list[str]:
 
 def format_report(result: dict) -> str:
     """Input reports, the layout and object tables (SpatialLM's two tables plus Miss), means, slices."""
-    parts = input_report_lines(result)
+    parts = [f"Evaluated {result['num_scenes']} scene(s)"] + input_report_lines(result)
     parts.append(class_table(result, result["layout_classes"], "Layouts"))
     parts.append(class_table(result, result["box_classes"], "Objects"))
     means = [["Mean", *(f"F1 @{t:g}" for t in result["settings"]["thresholds"][:2]), "Miss @0.25", "classes"]]

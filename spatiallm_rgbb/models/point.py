@@ -9,7 +9,7 @@ Contents
 - batch/offset helpers: :func:`batch2offset`, :func:`offset2batch`, :func:`offset2bincount`.
 - serialization: :func:`morton_code` (z-order), :func:`serialization_code` ("z" / "z-trans",
   batch index in the top bits) and :func:`serialize` (sets ``serialized_*`` keys on a Point).
-- :func:`submanifold_neighbors`, :func:`submanifold_conv3d`, :class:`SubMConv3d`: submanifold sparse
+- :func:`submanifold_neighbors`, :func:`neighbor_pairs`, :func:`submanifold_conv3d`, :class:`SubMConv3d`: submanifold sparse
   3D convolution found by hashing (batch, grid coord) keys with sort/searchsorted.
 - :func:`build_patch_layout`, :class:`SerializedAttention`: attention inside serialized patches
   that never span two scenes; optional 3D rotary position embedding (:func:`apply_rope_3d`).
@@ -343,37 +343,56 @@ def submanifold_neighbors(
     return voxel_of_point, neighbors
 
 
+def neighbor_pairs(neighbors: torch.Tensor) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+    """Per kernel offset k, the (dst voxel, src voxel) pairs with src = neighbors[dst, k] >= 0.
+
+    Args:
+        neighbors: (V, K3) from :func:`submanifold_neighbors`.
+    Returns:
+        K3 pairs of (P_k,) long tensors (dst ascending).
+    """
+    valid = neighbors.t() >= 0  # (K3, V)
+    k_idx, dst = torch.nonzero(valid, as_tuple=True)  # sorted by k, then dst
+    src = neighbors.t()[k_idx, dst]
+    sizes = valid.sum(1).tolist()
+    return list(zip(torch.split(dst, sizes), torch.split(src, sizes)))
+
+
 def submanifold_conv3d(
     feat: torch.Tensor,
     voxel_of_point: torch.Tensor,
-    neighbors: torch.Tensor,
+    pairs: Sequence[Tuple[torch.Tensor, torch.Tensor]],
     weight: torch.Tensor,
     bias: Optional[torch.Tensor] = None,
 ) -> torch.Tensor:
     """Submanifold sparse 3D convolution (outputs only at occupied voxels).
 
     out[i] = bias + sum_k sum_{j in voxel(v_i + offset_k)} feat[j] @ weight[k]; points sharing a voxel
-    are summed as that voxel's input and all receive the voxel's output.
+    are summed as that voxel's input and all receive the voxel's output. Work is proportional to the
+    number of occupied neighbour pairs (a loop over the K3 kernel offsets, none over points).
 
     Args:
         feat: (n, Cin).
-        voxel_of_point, neighbors: from :func:`submanifold_neighbors`.
+        voxel_of_point: (n,) from :func:`submanifold_neighbors`.
+        pairs: K3 (dst, src) voxel pairs from :func:`neighbor_pairs`.
         weight: (K3, Cin, Cout), offset order of :func:`kernel_offsets`.
         bias: (Cout,) or None.
     Returns:
         (n, Cout).
     """
-    n_vox, k3 = neighbors.shape
-    cin = feat.shape[1]
+    if len(pairs) != weight.shape[0]:
+        raise ValueError(f"got {len(pairs)} offset pair lists for a kernel of {weight.shape[0]} offsets")
+    n_vox = int(voxel_of_point.max()) + 1 if voxel_of_point.numel() else 0
+    cin, cout = weight.shape[1], weight.shape[2]
     if n_vox == feat.shape[0]:
         # one point per voxel: voxel v holds exactly one point -> permute instead of summing
         vox_feat = feat.new_empty(feat.shape).index_copy(0, voxel_of_point, feat)
     else:
         vox_feat = feat.new_zeros(n_vox, cin).index_add(0, voxel_of_point, feat)
-    padded = torch.cat([vox_feat, vox_feat.new_zeros(1, cin)], dim=0)
-    idx = torch.where(neighbors < 0, torch.full_like(neighbors, n_vox), neighbors)
-    gathered = padded[idx].reshape(n_vox, k3 * cin)
-    out = gathered @ weight.reshape(k3 * cin, -1)
+    out = vox_feat.new_zeros(n_vox, cout)
+    for k, (dst, src) in enumerate(pairs):
+        if dst.numel():
+            out.index_add_(0, dst, vox_feat[src] @ weight[k])
     if bias is not None:
         out = out + bias
     return out[voxel_of_point]
@@ -382,8 +401,8 @@ def submanifold_conv3d(
 class SubMConv3d(nn.Module):
     """Submanifold sparse conv over a Point (``feat``, ``grid_coord``, ``batch``).
 
-    ``forward(point) -> (n, out_channels)``. The neighbour table is cached on the Point under
-    ``"subm_neighbors_k{kernel_size}"`` (shared by all blocks of one stage).
+    ``forward(point) -> (n, out_channels)``. ``(voxel_of_point, neighbor pairs)`` are cached on the
+    Point under ``"subm_neighbors_k{kernel_size}"`` (shared by all blocks of one stage).
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = True) -> None:
@@ -401,9 +420,10 @@ class SubMConv3d(nn.Module):
     def forward(self, point: Point) -> torch.Tensor:
         key = f"subm_neighbors_k{self.kernel_size}"
         if key not in point:
-            point[key] = submanifold_neighbors(point["grid_coord"], point["batch"], self.kernel_size)
-        voxel_of_point, neighbors = point[key]
-        return submanifold_conv3d(point["feat"], voxel_of_point, neighbors, self.weight, self.bias)
+            voxel_of_point, neighbors = submanifold_neighbors(point["grid_coord"], point["batch"], self.kernel_size)
+            point[key] = (voxel_of_point, neighbor_pairs(neighbors))
+        voxel_of_point, pairs = point[key]
+        return submanifold_conv3d(point["feat"], voxel_of_point, pairs, self.weight, self.bias)
 
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}"

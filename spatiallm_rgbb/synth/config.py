@@ -37,7 +37,8 @@ class SceneConfig:
     Floor plan:
         footprint_size: side lengths (m) of the footprint's bounding rectangle, per axis.
         room_scale_per_extra_room: the split axis of a multi-room footprint is stretched by this
-            factor per extra room.
+            factor per extra room ...
+        max_footprint_side: ... up to this length (m).
         l_shape_prob: probability that the footprint is L-shaped (a rectangle minus a corner notch).
         multi_room_probs: probabilities of 1, 2, 3 rooms (an interior wall splits the footprint).
         min_room_width: smallest room extent (m) across a split.
@@ -80,7 +81,8 @@ class SceneConfig:
     """
 
     footprint_size: Range = (3.5, 7.0)
-    room_scale_per_extra_room: float = 0.6
+    room_scale_per_extra_room: float = 0.45
+    max_footprint_side: float = 11.0
     l_shape_prob: float = 0.35
     multi_room_probs: Tuple[float, float, float] = (0.55, 0.33, 0.12)
     min_room_width: float = 2.0

@@ -341,7 +341,8 @@ def make_floorplan(rng: np.random.Generator, cfg: SceneConfig) -> FloorPlan:
     n_rooms = int(rng.choice(3, p=np.asarray(cfg.multi_room_probs, dtype=float))) + 1
     axis = int(rng.integers(2))
     size = [_uniform(rng, cfg.footprint_size), _uniform(rng, cfg.footprint_size)]
-    size[axis] *= 1.0 + cfg.room_scale_per_extra_room * (n_rooms - 1)
+    size[axis] = min(size[axis] * (1.0 + cfg.room_scale_per_extra_room * (n_rooms - 1)),
+                     max(cfg.max_footprint_side, size[axis]))
     w, d = (round(s * 20.0) / 20.0 for s in size)
     notch = None
     if rng.random() < cfg.l_shape_prob:

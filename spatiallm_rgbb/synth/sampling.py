@@ -113,6 +113,11 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
     F = _Faces(rng, cfg, cfg.points_per_m2 * factor)
     H = plan.height
 
+    from shapely.geometry import Point
+
+    def footprint_contains(xy) -> bool:
+        return bool(plan.footprint.contains(Point(float(xy[0]), float(xy[1]))))
+
     # walls: faces, tops
     face_surface: dict[tuple[int, int], int] = {}
     for i, w in enumerate(walls):
@@ -124,7 +129,14 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
                 continue
             sid = F.new_surface()
             face_surface[(i, side)] = sid
-            F.add(start + n * side * w.thickness / 2, span, np.array([0.0, 0.0, H]),
+            u0, u1 = -w.ext, w.length + w.ext
+            if w.exterior and side == w.inward:  # inner face: extended only round reflex corners
+                off = w.normal * side * w.thickness / 2
+                if not footprint_contains(np.asarray(w.a) - w.direction * 0.01 + off):
+                    u0 = 0.0
+                if not footprint_contains(np.asarray(w.b) + w.direction * 0.01 + off):
+                    u1 = w.length
+            F.add(_v3(w.a) + d * u0 + n * side * w.thickness / 2, d * (u1 - u0), np.array([0.0, 0.0, H]),
                   group=WALL, inst=i, surf=sid, tag=_WALL_FACE, owner=i)
         if not ceiling:
             sid = F.new_surface()
@@ -142,7 +154,7 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
         inner_side = w.inward if w.exterior else 1
         reveal_sid = face_surface.get((o.wall, inner_side), face_surface.get((o.wall, -inner_side)))
         n_lo, n_hi = -t2, t2
-        if o.kind == "door" and o.leaf_offset is not None and len(o.leaf_sides) == 1:
+        if o.leaf_offset is not None and len(o.leaf_sides) == 1:  # seen from one side: up to the leaf/pane
             n_lo, n_hi = sorted((o.leaf_offset, o.leaf_sides[0] * t2))
         u0 = o.s - o.width / 2
         base = _v3(w.a) + d * u0 + np.array([0.0, 0.0, o.bottom])
