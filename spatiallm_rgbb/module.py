@@ -55,10 +55,23 @@ class RGBBAdapterModule(nn.Module):
         self.runtime = RGBBRuntime()
         self.handles: List[Any] = []
 
+    def _apply(self, fn, *args, **kwargs):
+        """Follow device moves but keep float32, like the host keeps its point backbone.
+
+        ``model.to(torch.bfloat16)`` / ``model.half()`` would otherwise round the plugin's weights; the conversion
+        is probed on a 1-element tensor and only its device is applied.
+        """
+        ref = self.code_stem.weight if hasattr(self, "code_stem") else None
+        if ref is None:
+            return super()._apply(fn, *args, **kwargs)
+        probe = fn(torch.zeros(1, dtype=torch.float32, device=ref.device))
+        device = probe.device
+        return super()._apply(lambda t: t.to(device=device), *args, **kwargs)
+
     def ensure_float32(self) -> None:
-        """Bring the plugin back to float32 after a ``model.to(bfloat16)`` (the host does so for its backbone)."""
+        """Bring the plugin back to float32 if something cast its parameters in place (e.g. ``param.data = ...``)."""
         if self.code_stem.weight.dtype != torch.float32:
-            self.to(torch.float32)
+            super()._apply(lambda t: t.float() if t.is_floating_point() else t)
 
     def extra_repr(self) -> str:
         return (

@@ -51,7 +51,7 @@ def _cli(argv):
 
 
 @pytest.fixture()
-def scene(tmp_path):
+def room_files(tmp_path):
     s = tiny_room(step=0.08)
     pcd = write_point_cloud(tmp_path / "scene.ply", s.points, colors=s.colors)
     layout = tmp_path / "scene.txt"
@@ -59,8 +59,8 @@ def scene(tmp_path):
     return s, pcd, layout
 
 
-def test_colorize_from_layout_end_to_end(scene, tmp_path, capsys):
-    s, pcd, layout = scene
+def test_colorize_from_layout_end_to_end(room_files, tmp_path, capsys):
+    s, pcd, layout = room_files
     out, png = tmp_path / "scene_rgbb.ply", tmp_path / "scene.png"
     rc = _cli(["colorize", "--pcd", pcd, "--layout", str(layout), "--out", str(out), "--png", str(png)])
     cap = capsys.readouterr()
@@ -78,8 +78,8 @@ def test_colorize_from_layout_end_to_end(scene, tmp_path, capsys):
     assert frac["blue"] > 1e-4 and frac["white"] < 0.97
 
 
-def test_colorize_from_labels_and_cleanup(scene, tmp_path, capsys):
-    s, pcd, layout = scene
+def test_colorize_from_labels_and_cleanup(room_files, tmp_path, capsys):
+    s, pcd, layout = room_files
     g = oracle_from_text(s.points, s.layout_text).groups
     names = np.array(["floor", "sofa", "wall", "door"])[g]
     np.save(tmp_path / "labels.npy", names)
@@ -95,8 +95,8 @@ def test_colorize_from_labels_and_cleanup(scene, tmp_path, capsys):
     assert read_point_cloud(tmp_path / "clean.ply", label_property=GROUP_PROPERTY).labels.shape == (rep.num_written,)
 
 
-def test_colorize_bad_input(scene, tmp_path, capsys):
-    s, pcd, layout = scene
+def test_colorize_bad_input(room_files, tmp_path, capsys):
+    s, pcd, layout = room_files
     np.save(tmp_path / "short.npy", np.array(["wall"] * 10))
     rc = _cli(["colorize", "--pcd", pcd, "--labels", str(tmp_path / "short.npy"), "--out", str(tmp_path / "o.ply")])
     assert rc == 2

@@ -161,3 +161,10 @@ def test_half_matching_boxes_threshold_split(tmp_path):
     e = res["per_class"]["sofa"]
     assert (e["f1@0.25"], e["f1@0.5"], e["miss@0.25"], e["miss@0.5"]) == (1.0, 0.0, 0.0, 1.0)
     assert math.isclose(res["mean"]["boxes"]["f1@0.5"], 0.0)
+
+
+def test_box_classes_argument_normalised_without_mapping(tmp_path):
+    res = run(write_set(tmp_path, {"a": [SOFA, CHAIR]}, {"a": [CHAIR]}), box_classes=["dining_chair"])
+    assert res["box_classes"] == ["dining chair"]
+    assert res["per_class"]["dining chair"]["f1@0.25"] == 1.0
+    assert res["unknown_classes"]["not_evaluated"]["gt"] == {"sofa": 1}

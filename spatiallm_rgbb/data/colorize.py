@@ -108,6 +108,8 @@ def colorize(
     sources = [x is not None for x in (layout, labels, label_property)]
     if sum(sources) != 1:
         raise ValueError("give exactly one semantic source: --layout, --labels or --label_property")
+    if layout is not None and label_map is not None:
+        raise ValueError("--label_map applies to --labels / --label_property, not to --layout")
     prec = parse_precedence(precedence)
     cloud = read_point_cloud(pcd, label_property=label_property, labels_path=labels)
     pts, colors, labs = cloud.points, cloud.colors_or_black, cloud.labels

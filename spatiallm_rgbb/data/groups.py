@@ -27,7 +27,7 @@ from __future__ import annotations
 import json
 import os
 import re
-from typing import Dict, Iterable, Mapping, Optional, Sequence, Tuple, Union
+from typing import Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -347,8 +347,3 @@ def apply_precedence(claims: Mapping[int, np.ndarray], num_points: int,
             raise ValueError(f"claim mask for {GROUP_NAMES[g]} has shape {m.shape}, expected ({num_points},)")
         out[m] = g
     return out
-
-
-def group_names_of(groups: Iterable[GroupLike]) -> Tuple[int, ...]:
-    """Several group names / ids -> a tuple of group ids."""
-    return tuple(group_id(g) for g in groups)

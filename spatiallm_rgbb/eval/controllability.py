@@ -13,7 +13,7 @@ from ..layout.entities import Bbox
 from .inputs import load_layout, read_label_mapping
 from .iou import MINIMUM_SCALE, box_iou_matrix, with_minimum_scale
 from .matching import match
-from .metrics import _map_boxes
+from .metrics import map_box_classes
 
 DEFAULT_INTENSITIES: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25)
 
@@ -103,7 +103,7 @@ def evaluate_controllability(
         lay = load_layout(path)
         if lay is None:
             raise FileNotFoundError(f"target file {path!r} does not exist")
-        boxes = _map_boxes(lay.bboxes, class_map, unmapped)
+        boxes = map_box_classes(lay.bboxes, class_map, unmapped)
         if len(lay.bboxes) != 1 or len(boxes) != 1:
             raise ValueError(
                 f"target file {path!r} must hold exactly one (mapped) Bbox line; found {len(lay.bboxes)} box(es), "
@@ -115,7 +115,7 @@ def evaluate_controllability(
             glay = load_layout(gpath)
             if glay is None:
                 raise FileNotFoundError(f"ground-truth file {gpath!r} does not exist")
-            gts[sid] = with_minimum_scale(_map_boxes(glay.bboxes, class_map, unmapped), minimum_scale)
+            gts[sid] = with_minimum_scale(map_box_classes(glay.bboxes, class_map, unmapped), minimum_scale)
 
     per_intensity: dict[str, dict] = {}
     for s in intensities:
@@ -131,7 +131,7 @@ def evaluate_controllability(
                 parse_warnings += [
                     {"file": path, "line_number": w.line_number, "line": w.line, "reason": w.reason} for w in lay.warnings
                 ]
-                preds = with_minimum_scale(_map_boxes(lay.bboxes, class_map, unmapped), minimum_scale)
+                preds = with_minimum_scale(map_box_classes(lay.bboxes, class_map, unmapped), minimum_scale)
             target = targets[sid]
             cands = [p for p in preds if p.class_name == target.class_name] if same_class else preds
             hit = bool(cands) and bool(np.any(box_iou_matrix(cands, [target], corrected_box_z)[:, 0] >= iou_threshold))

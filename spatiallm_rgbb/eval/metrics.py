@@ -106,7 +106,7 @@ def _layout_elements(layout: Layout, excluded: Counter) -> dict[str, list[tuple[
     return out
 
 
-def _map_boxes(
+def map_box_classes(
     boxes: Sequence[Bbox], class_map: Optional[Mapping[str, str]], unmapped: Counter
 ) -> list[Bbox]:
     """Boxes renamed through the mapping (``_`` -> space first); unmapped ones dropped and counted."""
@@ -139,7 +139,9 @@ def run_evaluation(
     dist_tolerance: float = DISTANCE_TOLERANCE,
 ) -> EvalRun:
     """Evaluate every scene; see the module docstring. ``box_classes=None`` means SpatialLM's 20
-    classes when ``class_map`` is given, else every class name found in the ground truth.
+    classes when ``class_map`` is given (as the official script, whatever the mapping's target
+    names; others are reported as not evaluated), else every class name found in the ground truth.
+    Without a mapping, given ``box_classes`` are normalised ``_`` -> space like the box names.
 
     Raises ``FileNotFoundError`` listing the scenes whose GT file is missing. Missing prediction
     files are evaluated as empty predictions and listed in ``reports["missing_predictions"]``.
@@ -173,14 +175,16 @@ def run_evaluation(
         )
 
     unmapped = {"pred": Counter(), "gt": Counter()}
-    mapped = {side: {sid: _map_boxes(lay.bboxes, class_map, unmapped[side]) for sid, lay in src.items()}
+    mapped = {side: {sid: map_box_classes(lay.bboxes, class_map, unmapped[side]) for sid, lay in src.items()}
               for side, src in (("pred", preds), ("gt", gts))}
     if box_classes is None:
         if class_map is not None:
             box_classes = SPATIALLM_EVAL_20
         else:
             box_classes = sorted({b.class_name for boxes in mapped["gt"].values() for b in boxes})
-    box_classes = tuple(box_classes)
+    elif class_map is None:  # names are compared after SpatialLM's "_" -> " " normalisation
+        box_classes = [c.replace("_", " ") for c in box_classes]
+    box_classes = tuple(dict.fromkeys(box_classes))
     overlap = set(box_classes) & set(LAYOUT_CLASSES)
     if overlap:
         raise ValueError(f"box classes {sorted(overlap)} collide with the layout class names {LAYOUT_CLASSES}")

@@ -110,7 +110,7 @@ class SceneConfig:
     yaw_jitter: float = 0.04
     placement_tries: int = 40
 
-    points_per_m2: float = 220.0
+    points_per_m2: float = 300.0
     surface_density_jitter: float = 0.25
     low_support_prob: float = 0.15
     low_support_factor: Range = (0.15, 0.4)

@@ -227,7 +227,7 @@ def _row(rng, clutter, max_h, classes, k_range, same_size: bool):
 
 
 def _storage_row(rng, clutter, max_h):
-    classes = ("cabinet", "wardrobe", "dresser", "refrigerator")
+    classes = ("cabinet", "cabinet", "wardrobe", "dresser", "refrigerator")
     return _row(rng, clutter, max_h, classes, (2, 4) if clutter else (1, 3), same_size=False), "wall"
 
 
@@ -249,13 +249,15 @@ def _tv_set(rng, clutter, max_h):
     return [_Item("tv_cabinet", 0.0, d / 2, 0.0, (w, d, h))], "wall"
 
 
-_SINGLES = _single(("chair", "stool", "side_table", "cabinet", "refrigerator", "nightstand", "dresser", "coffee_table"))
+_SINGLES = _single(("chair", "stool", "side_table", "cabinet", "nightstand", "dresser", "coffee_table", "sofa"))
 ROOM_TYPES: dict[str, tuple[Callable, ...]] = {
     "bedroom": (_bed_set, _storage_row, _SINGLES, _single(("chair", "stool", "dresser"))),
     "living": (_sofa_set, _tv_set, _SINGLES, _chair_row),
     "dining": (_dining_set, _storage_row, _single(("refrigerator", "cabinet")), _SINGLES),
     "storage": (_storage_row, _chair_row, _SINGLES, _storage_row),
 }
+
+_ROOM_TYPE_PROBS = np.array([0.3, 0.25, 0.25, 0.2])  # bedroom, living, dining, storage
 
 
 # -- placement ---------------------------------------------------------------------------------
@@ -299,9 +301,6 @@ def place_furniture(plan, rng: np.random.Generator, cfg: SceneConfig) -> list[Bo
 
     Boxes may touch (within 6 mm after 1 cm rounding) but never interpenetrate further.
     """
-    import shapely
-    from shapely.geometry import Polygon
-
     max_h = plan.height - 0.15
     clear = door_clearances(plan)
     boxes: list[BoxGeom] = []
@@ -311,55 +310,18 @@ def place_furniture(plan, rng: np.random.Generator, cfg: SceneConfig) -> list[Bo
     for r, free in enumerate(plan.free):
         free_tol = free.buffer(_CONTAIN_TOL, join_style="mitre")
         edges = [e for e in _edges(free) if np.linalg.norm(e[1] - e[0]) > 0.3]
-        room_type = types[int(rng.integers(len(types)))]
+        room_type = types[int(rng.choice(len(types), p=_ROOM_TYPE_PROBS))]
         makers = list(ROOM_TYPES[room_type])
         n_groups = int(rng.integers(cfg.groups_per_room[0], cfg.groups_per_room[1] + 1))
         while len(makers) < n_groups:
             makers.append(_SINGLES)
         for make in makers[:n_groups]:
             clutter = bool(rng.random() < cfg.clutter_prob)
-            items, anchor = make(rng, clutter, max_h)
-            polys_local = [_poly((it.x, it.y), it.size[:2], it.yaw) for it in items]
-            x0, y0, x1, y1 = shapely.union_all(polys_local).bounds
-            for it in items:  # group frame: x centred, back edge at y = 0
-                it.x -= (x0 + x1) / 2
-                it.y -= y0
-            gw, gd = x1 - x0, y1 - y0
-            placed = None
-            for _ in range(cfg.placement_tries):
-                on_wall = anchor == "wall" or (anchor == "either" and rng.random() < 0.6)
-                if on_wall:
-                    ok = [e for e in edges if np.linalg.norm(e[1] - e[0]) >= gw + 0.02]
-                    if not ok:
-                        continue
-                    lens = np.array([np.linalg.norm(e[1] - e[0]) - gw for e in ok]) + 1e-3
-                    p, q = ok[int(rng.choice(len(ok), p=lens / lens.sum()))]
-                    d = (q - p) / np.linalg.norm(q - p)
-                    n = np.array([-d[1], d[0]])
-                    t = float(rng.uniform(0.01 + gw / 2, np.linalg.norm(q - p) - 0.01 - gw / 2))
-                    origin = p + d * t + n * float(rng.uniform(0.01, 0.02))
-                    yaw = math.atan2(d[1], d[0]) + float(rng.normal(0.0, cfg.yaw_jitter)) * (rng.random() < 0.3)
-                else:
-                    bx0, by0, bx1, by1 = free.bounds
-                    centre = np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1)])
-                    if rng.random() < cfg.free_yaw_prob:
-                        yaw = float(rng.uniform(-math.pi, math.pi))
-                    else:
-                        yaw = float(rng.integers(4)) * math.pi / 2 + float(rng.normal(0.0, cfg.yaw_jitter))
-                    origin = centre - rot2(yaw) @ np.array([0.0, gd / 2])
-                cand = _materialize(items, origin, yaw, group, r)
-                polys = [_poly(b.center[:2], b.size[:2], b.yaw) for b in cand]
-                if not all(free_tol.contains(pg) for pg in polys):
-                    continue
-                small = [pg.buffer(-_TOUCH_TOL, join_style="mitre") for pg in polys]
-                if any(pg.intersects(c) for pg in polys for c in clear):
-                    continue
-                if shrunk and any(bool(np.any(shapely.intersects(np.asarray(shrunk, dtype=object), s))) for s in small):
-                    continue
-                if any(small[i].intersects(small[j]) for i in range(len(small)) for j in range(i + 1, len(small))):
-                    continue
-                placed = (cand, small)
-                break
+            for attempt in range(2):  # a packed arrangement that does not fit is retried loose (smaller)
+                placed = _place_group(make(rng, clutter and attempt == 0, max_h), free, free_tol, edges, clear,
+                                      shrunk, group, r, rng, cfg)
+                if placed is not None:
+                    break
             if placed is not None:
                 boxes.extend(placed[0])
                 shrunk.extend(placed[1])
@@ -367,6 +329,55 @@ def place_furniture(plan, rng: np.random.Generator, cfg: SceneConfig) -> list[Bo
     # SpatialLM's order: by centre (y, then x)
     boxes.sort(key=lambda b: (b.center[1], b.center[0]))
     return boxes
+
+
+def _place_group(made, free, free_tol, edges, clear, shrunk, group, r, rng, cfg):
+    """Try ``cfg.placement_tries`` random poses of one arrangement; (boxes, shrunk polygons) or None."""
+    import shapely
+
+    items, anchor = made
+    polys_local = [_poly((it.x, it.y), it.size[:2], it.yaw) for it in items]
+    x0, y0, x1, y1 = shapely.union_all(polys_local).bounds
+    for it in items:  # group frame: x centred, back edge at y = 0
+        it.x -= (x0 + x1) / 2
+        it.y -= y0
+    gw, gd = x1 - x0, y1 - y0
+    placed = None
+    for _ in range(cfg.placement_tries):
+        on_wall = anchor == "wall" or (anchor == "either" and rng.random() < 0.6)
+        if on_wall:
+            ok = [e for e in edges if np.linalg.norm(e[1] - e[0]) >= gw + 0.02]
+            if not ok:
+                continue
+            lens = np.array([np.linalg.norm(e[1] - e[0]) - gw for e in ok]) + 1e-3
+            p, q = ok[int(rng.choice(len(ok), p=lens / lens.sum()))]
+            d = (q - p) / np.linalg.norm(q - p)
+            n = np.array([-d[1], d[0]])
+            t = float(rng.uniform(0.01 + gw / 2, np.linalg.norm(q - p) - 0.01 - gw / 2))
+            origin = p + d * t + n * float(rng.uniform(0.01, 0.02))
+            yaw = math.atan2(d[1], d[0]) + float(rng.normal(0.0, cfg.yaw_jitter)) * (rng.random() < 0.3)
+        else:
+            bx0, by0, bx1, by1 = free.bounds
+            centre = np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1)])
+            if rng.random() < cfg.free_yaw_prob:
+                yaw = float(rng.uniform(-math.pi, math.pi))
+            else:
+                yaw = float(rng.integers(4)) * math.pi / 2 + float(rng.normal(0.0, cfg.yaw_jitter))
+            origin = centre - rot2(yaw) @ np.array([0.0, gd / 2])
+        cand = _materialize(items, origin, yaw, group, r)
+        polys = [_poly(b.center[:2], b.size[:2], b.yaw) for b in cand]
+        if not all(free_tol.contains(pg) for pg in polys):
+            continue
+        small = [pg.buffer(-_TOUCH_TOL, join_style="mitre") for pg in polys]
+        if any(pg.intersects(c) for pg in polys for c in clear):
+            continue
+        if shrunk and any(bool(np.any(shapely.intersects(np.asarray(shrunk, dtype=object), s))) for s in small):
+            continue
+        if any(small[i].intersects(small[j]) for i in range(len(small)) for j in range(i + 1, len(small))):
+            continue
+        placed = (cand, small)
+        break
+    return placed
 
 
 def touching_pairs(boxes: list[BoxGeom], tol: float = 0.02) -> int:
