@@ -12,11 +12,13 @@ Modules (one job each):
 * :mod:`.ply`: PLY read / write with open3d and SpatialLM's cleanup keeping labels;
 * :mod:`.preview`: PNG preview (top + oblique view);
 * :mod:`.colorize`: the ``spatiallm-rgbb colorize`` command;
+* :mod:`.dataset`: a torch Dataset of SpatialLM-style SFT samples and the NaN-padding collator;
 * :mod:`.tiny_scene`: a tiny synthetic room for examples and tests.
 
 Nothing here imports open3d or matplotlib at import time.
 """
 
+from .dataset import LayoutDataset, PointCloudCollator, SceneRecord, records_from_folder, training_layout_text
 from .controls import perturb_groups, random_code, scale_intensity, switch_groups, switch_instances
 from .groups import (
     DEFAULT_PRECEDENCE,
@@ -35,6 +37,7 @@ from .preprocess import DEFAULT_NUM_BINS, Preprocessed, grid_size_for, preproces
 from .target import target_groups_from_indices, target_groups_from_pixel_index, target_groups_from_point_map
 
 __all__ = [
+    "LayoutDataset", "PointCloudCollator", "SceneRecord", "records_from_folder", "training_layout_text",
     "perturb_groups", "random_code", "scale_intensity", "switch_groups", "switch_instances",
     "DEFAULT_PRECEDENCE", "build_label_map", "default_label_map", "ids_to_groups", "labels_to_groups",
     "load_label_map", "names_to_groups", "normalize_class_name", "parse_precedence",
