@@ -107,6 +107,35 @@ class BackboneAdapter:
         out["batch"] = torch.zeros(count, dtype=torch.long, device=data["feat"].device)
         return out
 
+    def batched_subsets(self, data: Mapping, masks: List[torch.Tensor]) -> dict:
+        """Several subsets of ``data`` as one call: subset i becomes scene i (``batch`` = i), ``offset`` dropped."""
+        n = self.num_points(data)
+        out = {}
+        for key, value in data.items():
+            if key == "offset":
+                continue
+            if isinstance(value, torch.Tensor) and value.dim() > 0 and value.shape[0] == n:
+                out[key] = torch.cat([value[m] for m in masks])
+            else:
+                out[key] = value
+        device = data["feat"].device
+        sizes = torch.stack([m.sum() for m in masks]).to(device)
+        out["batch"] = torch.repeat_interleave(torch.arange(len(masks), device=device), sizes)
+        return out
+
+    def batch_invariant(self, backbone: nn.Module) -> bool:
+        """Whether one call over several scenes gives each scene the tokens a call of its own would.
+
+        True for the project's reference encoders (``patch_size_from_smallest_cloud=False``) and for upstream
+        encoders whose attention runs on the flash path (patch size independent of the batch); False otherwise
+        (upstream without flash sets the patch size from the smallest cloud in the call).
+        """
+        flag = getattr(backbone, "patch_size_from_smallest_cloud", None)
+        if flag is not None:
+            return not bool(flag)
+        flash = [bool(m.enable_flash) for m in backbone.modules() if hasattr(m, "enable_flash")]
+        return bool(flash) and all(flash)
+
     # ------------------------------------------------------------------------------------------ outputs
     def token_features(self, output: Any) -> torch.Tensor:
         """(n_tokens, C) token features of a backbone output."""

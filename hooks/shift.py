@@ -5,11 +5,24 @@ the call it runs the class-filtered passes through the same backbone on the same
 the group's points (never on zero points), mean-pools their tokens into prototypes, and replaces the scene's
 tokens by ``h + alpha * sum_k w_k delta_k``. The filtered passes re-enter the backbone: the input and stem hooks
 run for them as usual, this hook leaves their outputs untouched.
+
+How the filtered passes run (``RGBBConfig.prototype_passes``):
+
+- ``"batched"``: every (scene, group) subset of the call in ONE encoder call, each subset a scene of its own
+  (``batch`` = subset index). Exact where the encoder's patching does not depend on the batch (the project's
+  reference encoders; upstream encoders on the flash-attention path).
+- ``"separate"``: one encoder call per subset (always exact; K calls per scene).
+- ``"auto"`` (default): batched where the adapter says the encoder is batch-invariant, else separate.
+
+``prototype_point_budget`` (opt-in approximate mode) keeps at most that many points per subset (a seeded
+random choice) for the filtered passes. ``prototype_grad``: ``"auto"`` runs the filtered passes without autograd
+when no backbone parameter requires grad (frozen point tower), ``"always"`` / ``"never"`` force it.
 """
 
 from __future__ import annotations
 
-from typing import Any, Tuple
+from contextlib import nullcontext
+from typing import Any, List, Tuple
 
 import torch
 from torch import nn
@@ -21,61 +34,124 @@ from .state import RGBBRuntime, SceneStats
 class SemanticShiftHook:
     """Forward hook on the point backbone (see the module docstring)."""
 
-    def __init__(self, adapter, runtime: RGBBRuntime, shift: SemanticShift):
+    def __init__(self, adapter, runtime: RGBBRuntime, shift: SemanticShift, config):
         self.adapter = adapter
         self.runtime = runtime
         self.shift = shift
+        self.config = config
 
     def __call__(self, module: nn.Module, args: Tuple[Any, ...], output: Any):
         runtime = self.runtime
         frame = runtime.frames.pop() if runtime.frames else None
-        if frame is None or frame.inner:
-            return None  # a class-filtered pass (or an unhooked call): tokens stay as the encoder made them
+        if frame is None:
+            return None
+        if frame.inner:
+            runtime.inner_stage_batch = frame.stage_batch  # read by _filtered_tokens after the call returns
+            return None  # a class-filtered pass: tokens stay as the encoder made them
         adapter = self.adapter
         tokens = adapter.token_features(output)
-        scenes = torch.unique(frame.scene)
+        scene_ids = torch.unique(frame.scene).tolist()
         token_scene = adapter.token_batch(output, frame.stage_batch)
         if token_scene is None:
-            if scenes.numel() > 1:
+            if len(scene_ids) > 1:
                 raise ValueError(
-                    f"the backbone call holds {scenes.numel()} scenes but its output does not say which scene each "
+                    f"the backbone call holds {len(scene_ids)} scenes but its output does not say which scene each "
                     "token belongs to; call the encoder one scene at a time (as SpatialLM does)"
                 )
             token_scene = torch.zeros(tokens.shape[0], dtype=torch.long, device=tokens.device)
 
+        prototypes, counts = self.prototypes(module, frame, scene_ids, tokens)
         shifted = tokens
-        for scene in scenes.tolist():
-            point_mask = frame.scene == scene
+        for i, scene in enumerate(scene_ids):
             token_mask = token_scene == scene
-            prototypes, counts = self._prototypes(module, frame, point_mask, tokens)
-            result = self.shift(tokens[token_mask], prototypes, counts > 0)
+            result = self.shift(tokens[token_mask] if len(scene_ids) > 1 else tokens, prototypes[i], counts[i] > 0)
             runtime.scene_stats.append(
-                SceneStats(counts=counts.to(torch.float32), weights=result.weights, ratio_logits=result.ratio_logits)
+                SceneStats(counts=counts[i].to(torch.float32), weights=result.weights, ratio_logits=result.ratio_logits)
             )
-            if scenes.numel() == 1:
+            if len(scene_ids) == 1:
                 shifted = result.tokens
             else:
-                index = token_mask.nonzero(as_tuple=True)
-                shifted = shifted.index_put(index, result.tokens)
+                shifted = shifted.index_put(token_mask.nonzero(as_tuple=True), result.tokens)
         return adapter.replace_features(output, shifted)
 
-    def _prototypes(
-        self, module: nn.Module, frame, point_mask: torch.Tensor, tokens: torch.Tensor
+    # ----------------------------------------------------------------------------------------- prototypes
+    def prototypes(
+        self, module: nn.Module, frame, scene_ids: List[int], tokens: torch.Tensor
     ) -> Tuple[torch.Tensor, torch.Tensor]:
-        """(3, C) prototypes and (3,) long point counts of one scene; empty groups give zero rows and no pass."""
-        width = tokens.shape[-1]
-        prototypes = tokens.new_zeros(NUM_GROUPS, width)
+        """(S, 3, C) mean-pooled filtered-pass tokens and (S, 3) long point counts for the call's S scenes.
+
+        Empty groups get zero prototypes and no encoder pass.
+        """
+        n_scenes, width = len(scene_ids), tokens.shape[-1]
+        counts = torch.zeros(n_scenes, NUM_GROUPS, dtype=torch.long, device=tokens.device)
+        prototypes = tokens.new_zeros(n_scenes, NUM_GROUPS, width)
         if frame.codes is None:
-            return prototypes, torch.zeros(NUM_GROUPS, dtype=torch.long, device=tokens.device)
-        active = (frame.codes > 0) & point_mask[:, None]
-        counts = active.sum(dim=0)
-        rows = []
-        for k, count in enumerate(counts.tolist()):
-            if count == 0:
-                rows.append(prototypes[k])
-                continue
-            subset = self.adapter.subset_input(frame.data, active[:, k])
-            with self.runtime.filtered_pass():
-                out = module(subset)
-            rows.append(self.adapter.token_features(out).to(tokens.dtype).mean(dim=0))
-        return torch.stack(rows), counts
+            return prototypes, counts
+        active = frame.codes > 0  # (n, 3)
+        subsets = []  # (scene row, group, point mask)
+        for i, scene in enumerate(scene_ids):
+            in_scene = (frame.scene == scene)[:, None] & active
+            counts[i] = in_scene.sum(dim=0)
+            for k, count in enumerate(counts[i].tolist()):
+                if count:
+                    subsets.append((i, k, self._budget(in_scene[:, k])))
+        if not subsets:
+            return prototypes, counts
+        with self._grad_context(module):
+            pooled = self._filtered_tokens(module, frame.data, [mask for _, _, mask in subsets], tokens.dtype)
+        rows = torch.tensor([i * NUM_GROUPS + k for i, k, _ in subsets], device=tokens.device)
+        flat = prototypes.reshape(n_scenes * NUM_GROUPS, width).index_put((rows,), pooled)
+        return flat.reshape(n_scenes, NUM_GROUPS, width), counts
+
+    def _budget(self, mask: torch.Tensor) -> torch.Tensor:
+        """Approximate mode: keep at most ``prototype_point_budget`` points of the subset (seeded choice)."""
+        budget = self.config.prototype_point_budget
+        if budget is None:
+            return mask
+        index = mask.nonzero(as_tuple=True)[0]
+        if index.numel() <= budget:
+            return mask
+        g = torch.Generator().manual_seed(int(self.config.prototype_seed) + int(index.numel()))
+        keep = index[torch.randperm(index.numel(), generator=g)[:budget].to(index.device)]
+        out = torch.zeros_like(mask)
+        out[keep] = True
+        return out
+
+    def _grad_context(self, module: nn.Module):
+        mode = self.config.prototype_grad
+        if mode == "always":
+            return nullcontext()
+        if mode == "never" or not any(p.requires_grad for p in module.parameters()):
+            return torch.no_grad()
+        return nullcontext()
+
+    def _batched(self, module: nn.Module) -> bool:
+        mode = self.config.prototype_passes
+        if mode == "auto":
+            return self.adapter.batch_invariant(module)
+        return mode == "batched"
+
+    def _filtered_tokens(self, module: nn.Module, data, masks: List[torch.Tensor], dtype: torch.dtype) -> torch.Tensor:
+        """(len(masks), C) mean token of the encoder run on each subset of ``data``."""
+        adapter, runtime = self.adapter, self.runtime
+        if len(masks) == 1 or not self._batched(module):
+            rows = []
+            for mask in masks:
+                with runtime.filtered_pass():
+                    out = module(adapter.subset_input(data, mask))
+                rows.append(adapter.token_features(out).to(dtype).mean(dim=0))
+            return torch.stack(rows)
+        batched = adapter.batched_subsets(data, masks)
+        runtime.inner_stage_batch = None
+        with runtime.filtered_pass():
+            out = module(batched)
+        feats = adapter.token_features(out).to(dtype)
+        which = adapter.token_batch(out, runtime.inner_stage_batch)
+        if which is None:
+            raise RuntimeError(
+                "batched class-filtered passes need the encoder to tell which subset each token belongs to; "
+                "set RGBBConfig(prototype_passes='separate') for this encoder"
+            )
+        sums = feats.new_zeros(len(masks), feats.shape[-1]).index_add(0, which, feats)
+        sizes = torch.bincount(which, minlength=len(masks)).clamp_min(1).to(feats.dtype)
+        return sums / sizes[:, None]

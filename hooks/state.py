@@ -63,6 +63,7 @@ class RGBBRuntime:
     scene_stats: Deque[SceneStats] = field(default_factory=lambda: deque(maxlen=4096))
     last_terms: Dict[str, Any] = field(default_factory=dict)
     calls: Dict[str, int] = field(default_factory=lambda: {"backbone": 0, "filtered": 0, "host": 0})
+    inner_stage_batch: Optional[torch.Tensor] = None
 
     @contextmanager
     def filtered_pass(self) -> Iterator[None]:

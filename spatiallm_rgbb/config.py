@@ -29,6 +29,14 @@ class RGBBConfig:
         projector_attr: attribute of the host holding the projector (SpatialLM: ``point_proj``).
         stem_path: dotted path of the encoder's input Linear inside the backbone (Sonata / Utonia:
             ``embedding.stem.linear``); ``None`` lets the adapter decide.
+        prototype_passes: how the class-filtered passes run: ``"batched"`` (all subsets of a call in one encoder
+            call), ``"separate"`` (one call per subset) or ``"auto"`` (batched where the adapter reports the
+            encoder batch-invariant, so the prototypes are exact either way).
+        prototype_grad: ``"auto"`` (filtered passes without autograd when no backbone parameter requires grad),
+            ``"always"`` or ``"never"``. Without autograd the stem's code columns learn from the main pass only.
+        prototype_point_budget: opt-in approximate prototypes: at most this many points per group and scene
+            enter the filtered passes (a seeded random choice); ``None`` (default) is exact.
+        prototype_seed: seed of that choice.
     """
 
     alpha: float = 0.1
@@ -44,6 +52,10 @@ class RGBBConfig:
     backbone_attr: str = "point_backbone"
     projector_attr: str = "point_proj"
     stem_path: Any = None
+    prototype_passes: str = "auto"
+    prototype_grad: str = "auto"
+    prototype_point_budget: Any = None
+    prototype_seed: int = 0
     extra: Dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -54,6 +66,12 @@ class RGBBConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.eps > 0:
             raise ValueError(f"eps must be > 0, got {self.eps}")
+        if self.prototype_passes not in ("auto", "batched", "separate"):
+            raise ValueError(f"prototype_passes must be 'auto', 'batched' or 'separate', got {self.prototype_passes!r}")
+        if self.prototype_grad not in ("auto", "always", "never"):
+            raise ValueError(f"prototype_grad must be 'auto', 'always' or 'never', got {self.prototype_grad!r}")
+        if self.prototype_point_budget is not None and int(self.prototype_point_budget) < 1:
+            raise ValueError(f"prototype_point_budget must be a positive integer or None, got {self.prototype_point_budget}")
         for name in ("delta_hidden", "router_hidden", "aux_hidden"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")

@@ -142,7 +142,7 @@ def attach(model: nn.Module, config: RGBBConfig) -> RGBBAdapterModule:
     handles.append(backbone.register_forward_pre_hook(CodeInputHook(adapter, runtime, stem.in_features, plugin)))
     handles.append(stem.register_forward_hook(StemCodeHook(runtime, plugin)))
     if plugin.shift is not None:
-        handles.append(backbone.register_forward_hook(SemanticShiftHook(adapter, runtime, plugin.shift), prepend=True))
+        handles.append(backbone.register_forward_hook(SemanticShiftHook(adapter, runtime, plugin.shift, config), prepend=True))
     else:
         handles.append(backbone.register_forward_hook(_FramePopHook(runtime), prepend=True))
     handles.extend(adapter.attach(backbone, runtime.capture_stage_batch))

@@ -131,6 +131,24 @@ def test_groups_instances_and_layout_are_consistent(tiny_scenes):
             assert o.wall_id in {w.id for w in scene.layout.walls}
 
 
+def test_layout_text_is_short_and_in_spatiallm_order(tiny_scenes):
+    import re
+
+    for sc in tiny_scenes[:20] + [generate_scene(0), generate_scene(1)]:
+        text = sc.layout_text()
+        for num in re.findall(r"-?\d+\.\d+", text):  # every value on the 1 cm / 0.01 rad grid
+            assert len(num.split(".")[1]) <= 2, num
+        lay = sc.layout
+        for w in lay.walls:  # corner a first by (y, x), walls sorted by (a, b) - SpatialLM's reorder
+            assert (w.ay, w.ax) <= (w.by, w.bx) and w.az == 0.0 and w.bz == 0.0
+        keys = [(w.ay, w.ax, w.by, w.bx) for w in lay.walls]
+        assert keys == sorted(keys)
+        for group in (lay.doors, lay.windows, lay.bboxes):
+            assert [e.id for e in group] == list(range(len(group)))
+            pos = [(e.position_y, e.position_x) for e in group]
+            assert pos == sorted(pos)
+
+
 # -- colours do not give the class away ---------------------------------------------------------
 def _instance_means(scenes, group):
     means = []
@@ -177,10 +195,10 @@ def test_l_shaped_and_multi_room_layouts():
             assert len(scene.layout.walls) == 4
             assert poly.area == pytest.approx((x1 - x0) * (y1 - y0))
     assert l_found
-    counts = [len(_footprint(generate_scene(s).layout)) for s in range(6)]
+    scenes = [generate_scene(s) for s in range(6)]
+    counts = [len(_footprint(sc.layout)) for sc in scenes]
     assert max(counts) >= 2 and min(counts) >= 1
-    for s in range(6):
-        assert len(_footprint(generate_scene(s).layout)) == generate_scene(s).stats["num_rooms"]
+    assert counts == [sc.stats["num_rooms"] for sc in scenes]
 
 
 def test_cluttered_touching_instances_without_overlap(tiny_scenes):
@@ -303,8 +321,9 @@ def test_write_dataset_round_trip(tmp_path):
             assert (out / sub / f"{sid}.{ext}").is_file()
     with open(out / "split.csv", newline="") as fh:
         split_rows = list(csv.DictReader(fh))
-    assert [r["id"] for r in split_rows] == ids
+    assert [r["scene_id"] for r in split_rows] == ids
     assert {r["split"] for r in split_rows} <= {"train", "val", "test"}
+    assert [r["split"] for r in split_rows] == [r["split"] for r in rows]
     with open(out / "metadata.csv", newline="") as fh:
         meta = list(csv.DictReader(fh))
     assert [m["id"] for m in meta] == ids

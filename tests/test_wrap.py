@@ -109,7 +109,7 @@ def test_generate_with_coloured_point_clouds_runs_the_semantic_path_once(host, p
     out = host.generate(**prompt, point_clouds=coloured[None], max_new_tokens=5, do_sample=False)
     assert out.shape[1] == prompt["input_ids"].shape[1] + 5
     assert calls["backbone"] == 1  # prefill only: nothing extra on decode steps
-    assert calls["filtered"] == 3  # one class-filtered pass per non-empty group
+    assert calls["filtered"] == 1  # the three class-filtered subsets batched into one encoder call
 
 
 def test_batched_scenes_with_nan_padding_match_single_scene_tokens(host, prompt):

@@ -505,8 +505,9 @@ def apply_rope_3d(x: torch.Tensor, pos: torch.Tensor, theta: float = 100.0, unit
     if m == 0:
         raise ValueError(f"3D rotary embedding needs a head dim >= 6, got {d}")
     half = m // 2
-    inv_freq = theta ** (-torch.arange(half, device=x.device, dtype=torch.float32) / half)
-    ang = (pos.to(torch.float32) / unit)[..., None] * inv_freq  # (..., K, 3, half)
+    ang_dtype = torch.float64 if x.dtype == torch.float64 else torch.float32  # angles never below fp32
+    inv_freq = theta ** (-torch.arange(half, device=x.device, dtype=ang_dtype) / half)
+    ang = (pos.to(ang_dtype) / unit)[..., None] * inv_freq  # (..., K, 3, half)
     cos, sin = ang.cos().to(x.dtype), ang.sin().to(x.dtype)
     xr = x[..., : 3 * m].unflatten(-1, (3, 2, half))  # (..., K, 3, 2, half)
     x1, x2 = xr[..., 0, :], xr[..., 1, :]

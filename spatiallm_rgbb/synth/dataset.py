@@ -6,7 +6,8 @@
     layout/<id>.txt       ground truth in SpatialLM's layout language
     labels/<id>.npy       (N,) int64 group ids (0 other, 1 furniture, 2 wall, 3 opening)
     instances/<id>.npy    (N,) int64 instance ids (-1 none; see ``synth.scene.instance_table``)
-    split.csv             id,split  (train / val / test; SpatialLM's create_dataset reads ``id``, ``split``)
+    split.csv             scene_id,split  (train / val / test; note SpatialLM's own create_dataset.py
+                          names the first column ``id``: metadata.csv has ``id`` and ``split`` too)
     metadata.csv          id,pcd,layout (what SpatialLM's eval.py reads: ``id``) + split, seed and
                           per-scene stats for failure slices (num_points, min_opening_width,
                           num_furniture, ...); missing values (no window in a scene) are empty cells
@@ -168,7 +169,7 @@ def write_dataset(
         rows.append(row)
     with open(out / "split.csv", "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
-        w.writerow(["id", "split"])
+        w.writerow(["scene_id", "split"])
         w.writerows([[r["id"], r["split"]] for r in rows])
     with open(out / "metadata.csv", "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)

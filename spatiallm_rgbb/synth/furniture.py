@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable
 
 import numpy as np
 
@@ -174,7 +174,7 @@ def _dining_set(rng, clutter, max_h):
     tw, td, th = sample_size(rng, "dining_table", max_h)
     items = [_Item("dining_table", 0.0, 0.0, 0.0, (tw, td, th))]
     cw, cd, ch = sample_size(rng, "chair", max_h)
-    cw = min(cw, cd + 0.04)
+    cw = _r2(min(cw, cd + 0.04))
     if clutter:
         k = max(1, min(4, int(tw // cw)))
         xs = (np.arange(k) - (k - 1) / 2) * cw

@@ -59,24 +59,23 @@ def instance_table(layout: Layout) -> list[tuple[str, object]]:
             + [("window", w) for w in layout.windows] + [("bbox", b) for b in layout.bboxes])
 
 
+def _g(x) -> float:
+    """A value already on the 1 cm / 0.01 rad grid, as its shortest float (drops float fuzz only)."""
+    return float(round(float(x), 2))
+
+
 def plan_to_layout(plan: FloorPlan, boxes: list[BoxGeom]) -> Layout:
     """The floor plan and boxes as SpatialLM layout entities (metres, 1 cm grid, radians)."""
     layout = Layout()
     for i, w in enumerate(plan.walls):
-        layout.walls.append(Wall(i, float(w.a[0]), float(w.a[1]), 0.0, float(w.b[0]), float(w.b[1]), 0.0,
-                                 float(w.height), float(w.thickness)))
-    n_doors = 0
+        layout.walls.append(Wall(i, _g(w.a[0]), _g(w.a[1]), 0.0, _g(w.b[0]), _g(w.b[1]), 0.0, _g(w.height), _g(w.thickness)))
     for o in plan.openings:
         c = o.center(plan.walls)
-        if o.kind == "door":
-            layout.doors.append(Door(n_doors, o.wall, float(c[0]), float(c[1]), float(c[2]), float(o.width), float(o.height)))
-            n_doors += 1
-        else:
-            layout.windows.append(Window(len(layout.windows), o.wall, float(c[0]), float(c[1]), float(c[2]),
-                                         float(o.width), float(o.height)))
+        cls, dest = (Door, layout.doors) if o.kind == "door" else (Window, layout.windows)
+        dest.append(cls(len(dest), o.wall, _g(c[0]), _g(c[1]), _g(c[2]), _g(o.width), _g(o.height)))
     for k, b in enumerate(boxes):
-        layout.bboxes.append(Bbox(k, b.class_name, float(b.center[0]), float(b.center[1]), float(b.center[2]),
-                                  float(b.angle), float(b.size[0]), float(b.size[1]), float(b.size[2])))
+        layout.bboxes.append(Bbox(k, b.class_name, _g(b.center[0]), _g(b.center[1]), _g(b.center[2]), _g(b.angle),
+                                  _g(b.size[0]), _g(b.size[1]), _g(b.size[2])))
     return layout
 
 

@@ -1,0 +1,111 @@
+"""The main job end to end on the reference tiny host, in well under a minute on 2 CPU cores.
+
+Build the tiny SpatialLM-compatible host, wrap it in one line, colour a small room from its layout (oracle RGBB),
+run a forward, a few stock ``transformers.Trainer`` steps printing each loss term, generate, then save the
+adapter and reload it into a fresh host and check the logits match.
+
+Run with ``spatiallm-rgbb quickstart`` or ``python examples/quickstart.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+
+def run_quickstart(out_dir: Optional[str] = None, steps: int = 4, seed: int = 0, verbose: bool = True) -> dict:
+    """Run the quickstart; returns what it measured (losses per step, max logit difference after reload, ...)."""
+    from transformers import Trainer, TrainerCallback, TrainingArguments
+
+    import spatiallm_rgbb
+    from spatiallm_rgbb.data import LayoutDataset, PointCloudCollator, SceneRecord
+    from spatiallm_rgbb.data.tiny_scene import tiny_room
+    from spatiallm_rgbb.models.reference import build_reference_host
+
+    say = print if verbose else (lambda *a, **k: None)
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="rgbb_quickstart_"))
+
+    # 1. a loaded host (here: the reference tiny host with random weights) and ONE line to wrap it
+    model, tokenizer = build_reference_host("tiny", seed=seed)
+    model = spatiallm_rgbb.wrap(model, spatiallm_rgbb.RGBBConfig(lambda_ratio=0.05, lambda_budget=0.05, lambda_entropy=0.01))
+    spatiallm_rgbb.print_trainable_parameters(model) if verbose else None
+
+    # 2. a small room coloured from its layout (oracle RGBB), preprocessed like SpatialLM
+    room = tiny_room(step=0.08, seed=seed)
+    records = [SceneRecord(f"room_{i}", points=room.points, colors=room.colors, layout=room.layout_text) for i in range(2)]
+    dataset = LayoutDataset(records, tokenizer, code_source="oracle")
+    sample = dataset[0]
+    counts = (sample["point_clouds"][:, 9:] > 0).sum(0).tolist()
+    say(f"scene: {sample['point_clouds'].shape[0]} voxels; furniture/wall/opening voxels {counts}; "
+        f"{sample['input_ids'].shape[0]} tokens")
+
+    # 3. a forward with the coloured cloud
+    collator = PointCloudCollator(tokenizer.pad_token_id)
+    batch = collator([sample])
+    model.train()
+    loss = model(**batch).loss
+    terms = spatiallm_rgbb.last_loss_terms(model)
+    say(f"forward: loss {float(loss):.4f} = L_AR {float(terms['loss_ar']):.4f} + ratio/budget/entropy terms")
+
+    # 4. a few stock HF Trainer steps, printing each loss term
+    history = []
+
+    class PrintTerms(TrainerCallback):
+        def on_step_end(self, args, state, control, **kwargs):
+            t = spatiallm_rgbb.last_loss_terms(model)
+            row = {k: float(t[k]) for k in ("loss", "loss_ar", "loss_ratio", "loss_budget", "entropy")}
+            history.append(row)
+            say(f"  step {state.global_step}: " + "  ".join(f"{k} {v:.4f}" for k, v in row.items()))
+
+    args = TrainingArguments(
+        output_dir=str(out / "trainer"), per_device_train_batch_size=2, max_steps=steps, learning_rate=3e-3,
+        report_to="none", use_cpu=True, save_strategy="no", logging_steps=1, remove_unused_columns=False,
+        seed=seed, disable_tqdm=True,
+    )
+    Trainer(model=model, args=args, train_dataset=dataset, data_collator=collator, callbacks=[PrintTerms()]).train()
+
+    # 5. generate with the coloured cloud (the untrained tiny model writes layout-shaped noise)
+    model.eval()
+    prompt_len = len(dataset.prompt_ids)
+    prompt = {"input_ids": sample["input_ids"][None, :prompt_len], "attention_mask": sample["attention_mask"][None, :prompt_len]}
+    with torch.no_grad():
+        generated = model.generate(**prompt, point_clouds=sample["point_clouds"][None], max_new_tokens=24, do_sample=False)
+    text = tokenizer.decode(generated[0, prompt_len:], skip_special_tokens=True)
+    say(f"generated: {text!r}")
+
+    # 6. save the adapter, reload it into a fresh host, compare logits
+    adapter_dir = spatiallm_rgbb.save_adapter(model, out / "adapter")
+    fresh, _ = build_reference_host("tiny", tokenizer=tokenizer, seed=seed)
+    with torch.no_grad():
+        # the host's own weights changed during training too; copy them, then restore the adapter alone
+        fresh.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("rgbb.")})
+    spatiallm_rgbb.wrap(fresh, adapter=adapter_dir)
+    with torch.no_grad():
+        a = model(**prompt, point_clouds=sample["point_clouds"][None]).logits
+        b = fresh(**prompt, point_clouds=sample["point_clouds"][None]).logits
+    diff = float((a - b).abs().max())
+    say(f"saved adapter to {adapter_dir} ({sorted(p.name for p in adapter_dir.iterdir())}); reload max |dlogit| {diff:.2e}")
+    spatiallm_rgbb.unwrap(model)
+    elapsed = time.perf_counter() - t0
+    say(f"done in {elapsed:.1f} s")
+    return {"history": history, "reload_max_abs_diff": diff, "generated": text, "adapter_dir": str(adapter_dir), "seconds": elapsed}
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("quickstart", help="wrap the tiny reference host, train a few steps, generate, save/reload")
+    p.add_argument("--out", default=None, help="output folder (default: a temporary folder)")
+    p.add_argument("--steps", type=int, default=4, help="Trainer steps")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    result = run_quickstart(args.out, steps=args.steps, seed=args.seed)
+    return 0 if result["reload_max_abs_diff"] == 0.0 else 1

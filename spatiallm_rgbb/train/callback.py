@@ -1,0 +1,217 @@
+"""``RGBBLoggingCallback``: the plugin's loss terms and routing statistics in the Trainer's logs.
+
+The wrapped host's loss hook adds the regularizers to ``outputs.loss`` itself, so the stock ``transformers.Trainer``
+trains a wrapped model unchanged. This callback only *reads*: after every training forward of the host it takes
+:func:`spatiallm_rgbb.last_loss_terms` and the micro-batch's weight, and at each log it adds, averaged over the
+optimizer steps since the previous log:
+
+============================ ===================================================================================
+``loss_ar``                  the host's own next-token loss L_AR
+``loss_ratio``               KL(p_gt || p_hat) of the auxiliary ratio head (mean over scenes with foreground)
+``loss_budget``              ||w_bar - p_gt||^2 (mean over scenes with foreground)
+``entropy``                  the routing entropy H(w) (mean over scenes), the term subtracted with lambda_entropy
+``routing_furniture`` etc.   mean router weight per group (furniture, wall, opening)
+``loss_total``               L_AR + l_ratio * ratio + l_budget * budget - l_entropy * entropy, what was optimised
+============================ ===================================================================================
+
+Averaging follows what the optimiser sees. When the Trainer passes ``num_items_in_batch`` (token-sum
+normalisation; transformers >= 4.46 does for a host whose ``forward`` takes ``**loss_kwargs``), the host's L_AR of a
+micro-batch is already its share of the window's mean and the loss hook weights the regularizers by the same share
+(``labels[..., 1:] != -100`` tokens of the micro-batch / ``num_items_in_batch``); every term here is weighted by that
+share. Without it every micro-batch weighs 1. So ``loss_total = loss_ar + l_r * loss_ratio + l_b * loss_budget -
+l_e * entropy`` holds for every logged row, and ``loss_total`` equals the Trainer's own ``loss``. Under
+``torch.distributed`` the sums are all-reduced across ranks before dividing, so every rank logs the global values.
+
+Ordering matters for TensorBoard / W&B: the Trainer puts ``callbacks=[...]`` *after* its reporting callbacks, which
+then write their logs before this callback has added its keys. :func:`add_rgbb_callbacks` inserts the callback
+first; the values always reach ``trainer.state.log_history`` and the progress bar.
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any, Dict, List, Optional
+
+import torch
+from torch import nn
+from transformers import TrainerCallback
+
+from ..hooks.loss import RegularizerLossHook
+from ..wrap import get_plugin, is_wrapped, last_loss_terms
+
+TERM_KEYS = ("loss_ratio", "loss_budget", "entropy")
+ROUTING_KEYS = ("routing_furniture", "routing_wall", "routing_opening")
+# order of the packed accumulator: weight, total, ar, ratio, budget, entropy, mass x3, micro-batches, with-terms weight
+_SLOTS = 11
+
+
+def find_wrapped_host(model: nn.Module) -> nn.Module:
+    """The wrapped host inside ``model`` (itself, or inside a PEFT / DDP container)."""
+    for m in model.modules():
+        if is_wrapped(m):
+            return m
+    raise ValueError(
+        f"{type(model).__name__} holds no model wrapped with spatiallm_rgbb.wrap; wrap the host before training"
+    )
+
+
+def _argument(signature: Optional[inspect.Signature], name: str, args: tuple, kwargs: dict) -> Any:
+    if name in kwargs:
+        return kwargs[name]
+    if args and signature is not None:
+        try:
+            return signature.bind_partial(*args).arguments.get(name)
+        except TypeError:
+            return None
+    return None
+
+
+class RGBBLoggingCallback(TrainerCallback):
+    """Log the RGBB loss terms and routing statistics (see the module docstring).
+
+    Args:
+        prefix: prepended to every key (e.g. ``"rgbb/"`` groups them in TensorBoard / W&B).
+        sync_across_ranks: all-reduce the sums across ``torch.distributed`` ranks at each log.
+    """
+
+    def __init__(self, prefix: str = "", sync_across_ranks: bool = True):
+        self.prefix = prefix
+        self.sync_across_ranks = sync_across_ranks
+        self._handle = None
+        self._host: Optional[nn.Module] = None
+        self._signature: Optional[inspect.Signature] = None
+        self._pending: List[torch.Tensor] = []
+        self._acc: Optional[torch.Tensor] = None
+        self._config = None
+
+    # ------------------------------------------------------------------------------------------ capture
+    def _capture(self, module: nn.Module, args: tuple, kwargs: dict, output: Any) -> None:
+        """Forward hook on the host (runs after the plugin's loss hook): record one training micro-batch."""
+        if not module.training or not torch.is_grad_enabled():
+            return
+        labels = _argument(self._signature, "labels", args, kwargs)
+        if labels is None:
+            return
+        terms = last_loss_terms(module)
+        if "loss_ar" not in terms:
+            return
+        share = RegularizerLossHook._micro_batch_share(labels, kwargs.get("num_items_in_batch"))
+        ar = terms["loss_ar"].detach().float().reshape(())
+        device = ar.device
+        w = torch.as_tensor(share, dtype=torch.float32, device=device).detach().reshape(())
+        row = torch.zeros(_SLOTS, dtype=torch.float64, device=device)
+        row[0] = w
+        row[1] = terms["loss"].detach().float().reshape(()).to(device)
+        row[2] = ar
+        if "loss_ratio" in terms:
+            row[3] = w * terms["loss_ratio"].float().to(device)
+            row[4] = w * terms["loss_budget"].float().to(device)
+            row[5] = w * terms["entropy"].float().to(device)
+            row[6:9] = w * terms["routing_mass"].float().to(device)
+            row[10] = w
+        row[9] = 1.0
+        self._pending.append(row)
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        rows = torch.stack([r.to(self._pending[0].device) for r in self._pending]).sum(dim=0)
+        self._pending.clear()
+        self._acc = rows if self._acc is None else self._acc + rows.to(self._acc.device)
+
+    # ------------------------------------------------------------------------------------------ events
+    def on_train_begin(self, args, state, control, model=None, **kwargs):
+        if model is None:
+            raise ValueError("RGBBLoggingCallback needs the model in on_train_begin (the Trainer passes it)")
+        self._remove_hook()
+        self._host = find_wrapped_host(model)
+        self._config = get_plugin(self._host).config
+        try:
+            self._signature = inspect.signature(self._host.forward)
+        except (TypeError, ValueError):
+            self._signature = None
+        self._handle = self._host.register_forward_hook(self._capture, with_kwargs=True)
+        self._pending.clear()
+        self._acc = None
+        return control
+
+    def on_substep_end(self, args, state, control, **kwargs):
+        self._flush()
+        return control
+
+    def on_step_end(self, args, state, control, **kwargs):
+        self._flush()
+        return control
+
+    def on_log(self, args, state, control, logs=None, **kwargs):
+        if logs is None or "loss" not in logs or self._handle is None:
+            return control  # not a training-loss log (evaluation, end-of-train summary)
+        self._flush()
+        acc = self._acc if self._acc is not None else torch.zeros(_SLOTS, dtype=torch.float64)
+        self._acc = None
+        acc = self._all_reduce(acc, args)
+        values = self.summarize(acc)
+        logs.update(values)
+        if state.log_history and state.log_history[-1].get("step") == state.global_step:
+            entry = state.log_history[-1]
+            if entry.get("loss") == logs.get("loss"):
+                entry.update(values)
+        return control
+
+    def on_train_end(self, args, state, control, **kwargs):
+        self._remove_hook()
+        return control
+
+    # ------------------------------------------------------------------------------------------ helpers
+    def summarize(self, acc: torch.Tensor) -> Dict[str, float]:
+        """Packed sums -> the logged values (empty when nothing was recorded)."""
+        acc = acc.double().cpu()
+        weight, count, w_terms = float(acc[0]), float(acc[9]), float(acc[10])
+        if count == 0 or weight <= 0:
+            return {}
+        p = self.prefix
+        out = {p + "loss_total": float(acc[1]) / weight, p + "loss_ar": float(acc[2]) / weight}
+        if w_terms > 0:
+            for i, key in enumerate(TERM_KEYS):
+                out[p + key] = float(acc[3 + i]) / weight
+            for i, key in enumerate(ROUTING_KEYS):
+                out[p + key] = float(acc[6 + i]) / w_terms
+        return out
+
+    def _all_reduce(self, acc: torch.Tensor, args) -> torch.Tensor:
+        if not self.sync_across_ranks:
+            return acc
+        import torch.distributed as dist
+
+        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+            return acc
+        device = getattr(args, "device", acc.device)
+        if dist.get_backend() == "gloo":
+            device = torch.device("cpu")
+        buf = acc.to(device=device, dtype=torch.float64).contiguous()
+        dist.all_reduce(buf, op=dist.ReduceOp.SUM)
+        return buf
+
+    def _remove_hook(self) -> None:
+        if self._handle is not None:
+            self._handle.remove()
+            self._handle = None
+
+
+def add_rgbb_callbacks(trainer, logging: bool = True, checkpoints: bool = True, prefix: str = "") -> list:
+    """Insert the package's callbacks at the front of ``trainer``'s callbacks; returns them.
+
+    Put first so that reporting callbacks (TensorBoard, W&B, ...) see the logged RGBB keys. ``checkpoints`` adds
+    :class:`~spatiallm_rgbb.train.checkpoint.RGBBCheckpointCallback` (adapter saved into every checkpoint).
+    """
+    from .checkpoint import RGBBCheckpointCallback
+
+    added = []
+    if logging:
+        added.append(RGBBLoggingCallback(prefix=prefix))
+    if checkpoints:
+        added.append(RGBBCheckpointCallback())
+    handler = trainer.callback_handler
+    for cb in reversed(added):
+        handler.callbacks.insert(0, cb)
+    return added

@@ -1,0 +1,105 @@
+"""Batched, separate, gradient-free and approximate class-filtered passes (issue 6)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+import spatiallm_rgbb as rgbb
+from spatiallm_rgbb.codes import append_groups
+from spatiallm_rgbb.models.sonata_like import sonata_like_tiny
+from spatiallm_rgbb.models.utonia_like import utonia_like_tiny
+from scenes import make_scene
+
+
+class Host(nn.Module):
+    def __init__(self, backbone):
+        super().__init__()
+        self.point_backbone = backbone
+        self.point_proj = nn.Linear(64, 8)
+
+
+def _input(rows):
+    return {
+        "coord": rows[:, 3:6],
+        "grid_coord": rows[:, :3].int(),
+        "feat": rows[:, 3:],
+        "batch": torch.zeros(rows.shape[0], dtype=torch.long),
+    }
+
+
+def _prototypes(host, rows, **cfg):
+    rgbb.wrap(host, rgbb.RGBBConfig(**cfg))
+    plugin = rgbb.get_plugin(host)
+    captured = {}
+    original = plugin.shift.forward
+
+    def spy(tokens, prototypes, present):
+        captured["p"] = prototypes.detach().clone()
+        return original(tokens, prototypes, present)
+
+    plugin.shift.forward = spy
+    plugin.runtime.calls.update(filtered=0)
+    with torch.no_grad():
+        out = host.point_backbone(_input(rows))
+    calls = plugin.runtime.calls["filtered"]
+    rgbb.unwrap(host)
+    return captured["p"], calls, out
+
+
+@pytest.mark.parametrize("build", [sonata_like_tiny, utonia_like_tiny])
+def test_batched_filtered_passes_equal_separate_ones_on_batch_invariant_encoders(build):
+    torch.manual_seed(0)
+    host = Host(build()).eval()
+    s = make_scene(900, seed=21)
+    rows = append_groups(s["rows"], s["groups"])
+    sep, sep_calls, _ = _prototypes(host, rows, prototype_passes="separate")
+    bat, bat_calls, _ = _prototypes(host, rows, prototype_passes="batched")
+    auto, auto_calls, _ = _prototypes(host, rows)
+    assert (sep_calls, bat_calls, auto_calls) == (3, 1, 1)
+    torch.testing.assert_close(bat, sep, atol=1e-5, rtol=0)
+    torch.testing.assert_close(auto, bat, atol=0, rtol=0)
+
+
+def test_auto_falls_back_to_separate_passes_where_patching_depends_on_the_batch():
+    torch.manual_seed(0)
+    host = Host(sonata_like_tiny(patch_size_from_smallest_cloud=True)).eval()
+    s = make_scene(900, seed=22)
+    rows = append_groups(s["rows"], s["groups"])
+    auto, auto_calls, _ = _prototypes(host, rows)
+    sep, _, _ = _prototypes(host, rows, prototype_passes="separate")
+    assert auto_calls == 3
+    torch.testing.assert_close(auto, sep, atol=0, rtol=0)
+
+
+def test_frozen_encoder_runs_the_filtered_passes_without_autograd():
+    torch.manual_seed(0)
+    host = Host(sonata_like_tiny())
+    host.point_backbone.requires_grad_(False)
+    rgbb.wrap(host)
+    plugin = rgbb.get_plugin(host)
+    grad_modes = []
+    host.point_backbone.register_forward_pre_hook(lambda m, a: grad_modes.append(torch.is_grad_enabled()))
+    s = make_scene(600, seed=23)
+    out = host.point_backbone(_input(append_groups(s["rows"], s["groups"])))
+    assert grad_modes == [True, False]  # main pass with autograd, the batched filtered pass without
+    out.sum().backward()
+    assert plugin.code_stem.weight.grad is not None  # still learns through the main pass
+    assert all(p.grad is None for p in host.point_backbone.parameters())
+
+
+def test_approximate_mode_caps_points_and_stays_close_to_exact():
+    torch.manual_seed(0)
+    host = Host(sonata_like_tiny()).eval()
+    s = make_scene(3000, seed=24)
+    rows = append_groups(s["rows"], s["groups"])
+    exact, _, _ = _prototypes(host, rows)
+    approx, _, _ = _prototypes(host, rows, prototype_point_budget=400)
+    again, _, _ = _prototypes(host, rows, prototype_point_budget=400)
+    torch.testing.assert_close(approx, again, atol=0, rtol=0)  # seeded: reproducible
+    assert not torch.equal(approx, exact)
+    cosine = torch.nn.functional.cosine_similarity(approx[0], exact[0], dim=-1)
+    assert (cosine > 0.9).all(), cosine
+    with pytest.raises(ValueError, match="prototype_point_budget"):
+        rgbb.RGBBConfig(prototype_point_budget=0)
