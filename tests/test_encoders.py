@@ -7,7 +7,6 @@ import itertools
 import pytest
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from spatiallm_rgbb.models.point import (
     GridPooling,

@@ -1,0 +1,141 @@
+"""``BenchConfig``: every knob of the synthetic ablation benchmark, with the ``quick`` and ``real`` presets.
+
+Everything here is shared by all variants (data, host size, optimiser, schedule, steps, batch, decoding); the
+variants themselves only differ as :mod:`.variants` describes. Units: metres (scenes), steps (optimiser updates).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any, Dict, Optional, Tuple
+
+from .variants import DEFAULT_INTENSITIES, DEFAULT_PERTURB_FRACTION
+
+# The real run's host: the tiny reference host ("tiny" preset: LLM hidden 64, 2 layers; Sonata-like 16/32/64)
+# made a little wider and deeper so it learns the layout language within the step budget on 2 CPU cores.
+REAL_LLM = dict(hidden_size=96, intermediate_size=192, num_hidden_layers=3, num_attention_heads=4, num_key_value_heads=2)
+REAL_POINT: Dict[str, Any] = {}
+
+
+@dataclass
+class BenchConfig:
+    """Knobs of :func:`spatiallm_rgbb.bench.run.run_bench`.
+
+    Data:
+        data_dir: the scene folder (``pcd/``, ``layout/``, ``labels/``, ``split.csv``, ``metadata.csv``); None
+            means ``<out_dir>/data``, generated when missing.
+        n_scenes, data_seed, scene_preset ("tiny" or "default"), scene_overrides: the generator call
+            (``write_dataset(data_dir, n_scenes, data_seed, SceneConfig.<preset>().replace(**overrides))``).
+        split: (train, val, test) fractions; val is written but unused (no model selection, no tuning).
+        max_train_scenes / max_test_scenes: use only the first scenes of a split (None: all).
+    Host:
+        num_bins: the host's ``num_bins``: point grid 32 m / num_bins and the layout bins (coarse on purpose: fewer
+            point tokens and shorter answers; 320 -> 0.1 m).
+        llm_overrides / point_overrides: on the reference host's ``"tiny"`` preset.
+        base_rgbb: :class:`~spatiallm_rgbb.RGBBConfig` overrides shared by *every* wrapped variant (default none:
+            the package defaults).
+        naive_width_factor: width of the naive-fusion semantic encoder relative to the host encoder.
+    Training (stock ``transformers.Trainer``, identical for every variant):
+        steps, batch_size, learning_rate, warmup_steps, weight_decay, max_grad_norm; cosine schedule, AdamW.
+        seeds: model seeds (init + data order); ``multi_seed`` variants use all of them, the others the first.
+    Inference / controls:
+        max_new_tokens: greedy decoding budget per scene (None: longest train/test answer + 25 %, + 16).
+        perturb_fraction: share of points re-coloured by the colour-perturbation control.
+        intensities: the intensity sweep (1.0 is the plain evaluation and is not repeated).
+    Execution:
+        out_dir: results folder; per task ``runs/<variant>/seed<k>/result.json`` (finished tasks are reused when
+            the config fingerprint matches).
+        variants: names to run (None: all registered variants).
+        jobs: parallel worker processes (one task each); threads: torch threads per process.
+    """
+
+    out_dir: str = "rgbb_bench"
+    data_dir: Optional[str] = None
+    n_scenes: int = 240
+    data_seed: int = 0
+    scene_preset: str = "tiny"
+    scene_overrides: Dict[str, Any] = field(default_factory=dict)
+    split: Tuple[float, float, float] = (0.75, 0.05, 0.2)
+    max_train_scenes: Optional[int] = None
+    max_test_scenes: Optional[int] = None
+
+    num_bins: int = 320
+    llm_overrides: Dict[str, Any] = field(default_factory=lambda: dict(REAL_LLM))
+    point_overrides: Dict[str, Any] = field(default_factory=lambda: dict(REAL_POINT))
+    base_rgbb: Dict[str, Any] = field(default_factory=dict)
+    naive_width_factor: float = 0.5
+
+    steps: int = 300
+    batch_size: int = 4
+    learning_rate: float = 3e-3
+    warmup_steps: int = 20
+    weight_decay: float = 0.0
+    max_grad_norm: float = 1.0
+    seeds: Tuple[int, ...] = (0, 1, 2)
+
+    max_new_tokens: Optional[int] = None
+    perturb_fraction: float = DEFAULT_PERTURB_FRACTION
+    intensities: Tuple[float, ...] = DEFAULT_INTENSITIES
+
+    variants: Optional[Tuple[str, ...]] = None
+    jobs: int = 1
+    threads: int = 1
+    preset: str = "custom"
+
+    def __post_init__(self) -> None:
+        if self.scene_preset not in ("tiny", "default"):
+            raise ValueError(f"scene_preset must be 'tiny' or 'default', got {self.scene_preset!r}")
+        for name in ("n_scenes", "num_bins", "steps", "batch_size", "jobs", "threads"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"BenchConfig.{name} must be a positive integer, got {getattr(self, name)!r}")
+        if not self.seeds:
+            raise ValueError("BenchConfig.seeds must list at least one seed")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"BenchConfig.seeds has duplicates: {self.seeds}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"BenchConfig.learning_rate must be > 0, got {self.learning_rate}")
+        self.seeds = tuple(int(s) for s in self.seeds)
+        self.split = tuple(float(x) for x in self.split)
+        self.intensities = tuple(float(x) for x in self.intensities)
+        if self.variants is not None:
+            self.variants = tuple(self.variants)
+
+    # ------------------------------------------------------------------------------------------ presets
+    @classmethod
+    def real(cls, out_dir: str = "rgbb_bench", **changes: Any) -> "BenchConfig":
+        """The real run (see ``docs/bench/README.md`` for what it costs on 2 CPU cores)."""
+        return cls(out_dir=out_dir, preset="real", **changes)
+
+    @classmethod
+    def quick(cls, out_dir: str = "rgbb_bench_quick", **changes: Any) -> "BenchConfig":
+        """A smoke run of every variant and control in a few minutes: few scenes, few steps, one seed.
+        Its numbers only show that the pipeline runs end to end; they do not measure the method."""
+        base = dict(
+            out_dir=out_dir, preset="quick", n_scenes=40, split=(0.8, 0.0, 0.2), max_test_scenes=4,
+            llm_overrides={}, steps=30, batch_size=2, warmup_steps=3, seeds=(0,), max_new_tokens=160,
+            jobs=1, threads=1,
+        )
+        base.update(changes)
+        return cls(**base)
+
+    # ------------------------------------------------------------------------------------------ helpers
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def fingerprint(self) -> str:
+        """A hash of everything that changes a task's result (not out_dir, variants, jobs, threads)."""
+        d = self.to_dict()
+        for k in ("out_dir", "variants", "jobs", "threads", "preset"):
+            d.pop(k, None)
+        return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+    @classmethod
+    def from_dict(cls, data: Dict[str, Any]) -> "BenchConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown BenchConfig fields {unknown}; known: {sorted(known)}")
+        return cls(**data)
