@@ -10,7 +10,7 @@ the Sonata / Utonia (PTv3) family: input dict ``{coord, grid_coord, feat, batch[
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Callable, List, Optional
+from typing import Any, List, Optional
 
 import torch
 from torch import nn
@@ -174,19 +174,26 @@ class BackboneAdapter:
         return new
 
     # ------------------------------------------------------------------------------------------ attach
-    def attach(self, backbone: nn.Module, capture: Callable[[torch.Tensor], None]) -> List[Any]:
+    def attach(self, backbone: nn.Module, runtime: Any) -> List[Any]:
         """Register the read-only hooks this adapter needs; returns their handles.
 
-        The default captures the ``batch`` of the final encoder stage's output, so tensor-returning encoders
-        (Sonata) still tell which scene each token belongs to.
+        The default captures the ``batch`` of the final encoder stage's output into the runtime's current call
+        frame, so tensor-returning encoders (Sonata) still tell which scene each token belongs to.
         """
         stage = self.final_stage(backbone)
         if stage is None:
             return []
+        return [stage.register_forward_hook(StageBatchCapture(runtime))]
 
-        def _capture(module, args, output):
-            if isinstance(output, Mapping) and output.get("batch") is not None:
-                capture(output["batch"])
-            return None
 
-        return [stage.register_forward_hook(_capture)]
+class StageBatchCapture:
+    """Forward hook on the final encoder stage: record its output's ``batch`` (a hook object, so deep copies of
+    the model capture into their own runtime)."""
+
+    def __init__(self, runtime: Any):
+        self.runtime = runtime
+
+    def __call__(self, module: nn.Module, args: Any, output: Any):
+        if isinstance(output, Mapping) and output.get("batch") is not None:
+            self.runtime.capture_stage_batch(output["batch"])
+        return None

@@ -1,6 +1,9 @@
 """The loss hook: ratio / budget / entropy regularizers added to the host's own loss.
 
-A forward pre-hook on the host clears the per-scene statistics of the previous forward; a forward hook adds
+The host's ``forward`` is wrapped accelerate-style (an instance attribute over the class method, restored by
+``remove()``), not hooked through ``register_forward_hook``: libraries call ``model.forward(...)`` directly too
+(peft < 0.14's tuners do), which module hooks would miss. Before the call the per-scene statistics of the previous
+forward are cleared; after it the hook adds
 
     L = L_AR + l_ratio * KL(p_gt || p_hat) + l_budget * ||w_bar - p_gt||^2 - l_ent * H(w)
 
@@ -18,6 +21,7 @@ The last step's terms are readable with :func:`spatiallm_rgbb.last_loss_terms` (
 
 from __future__ import annotations
 
+import functools
 import inspect
 from typing import Any, Dict, Optional, Tuple
 
@@ -67,8 +71,34 @@ def regularizer_terms(runtime: RGBBRuntime, eps: float) -> Optional[Dict[str, to
     }
 
 
+def _wrapped_forward(hook: "RegularizerLossHook", host: nn.Module, previous: Any, *args: Any, **kwargs: Any) -> Any:
+    hook.before(host, args, kwargs)
+    output = previous(*args, **kwargs)
+    replaced = hook.after(host, args, kwargs, output)
+    return output if replaced is None else replaced
+
+
+class ForwardWrapHandle:
+    """Undo :meth:`RegularizerLossHook.attach`: restore the forward that was there before."""
+
+    def __init__(self, module: nn.Module, wrapper: Any, previous: Any, had_instance_forward: bool):
+        self.module, self.wrapper, self.previous, self.had_instance_forward = module, wrapper, previous, had_instance_forward
+
+    def remove(self) -> None:
+        current = self.module.__dict__.get("forward")
+        if current is not self.wrapper:
+            raise RuntimeError(
+                f"{type(self.module).__name__}.forward was wrapped again after spatiallm_rgbb.wrap; remove that wrapper "
+                "(e.g. accelerate's remove_hook_from_module) before spatiallm_rgbb.unwrap"
+            )
+        if self.had_instance_forward:
+            self.module.forward = self.previous
+        else:
+            del self.module.forward
+
+
 class RegularizerLossHook:
-    """Host forward pre-hook (:meth:`before`) and forward hook (:meth:`after`), both ``with_kwargs=True``."""
+    """Wraps the host's forward: :meth:`before` the call, :meth:`after` it (see the module docstring)."""
 
     def __init__(self, runtime: RGBBRuntime, config: RGBBConfig, host: nn.Module):
         self.runtime = runtime
@@ -77,6 +107,18 @@ class RegularizerLossHook:
             self._signature = inspect.signature(host.forward)
         except (TypeError, ValueError):
             self._signature = None
+
+    def attach(self, host: nn.Module) -> ForwardWrapHandle:
+        """Wrap ``host.forward``; returns the handle whose ``remove()`` restores it.
+
+        The wrapper is a ``functools.partial`` (not a closure), so ``copy.deepcopy(model)`` gives a copy whose
+        forward runs the copy.
+        """
+        had_instance_forward = "forward" in host.__dict__
+        previous = host.forward
+        forward = functools.update_wrapper(functools.partial(_wrapped_forward, self, host, previous), previous)
+        host.forward = forward
+        return ForwardWrapHandle(host, forward, previous, had_instance_forward)
 
     def before(self, module: nn.Module, args: Tuple[Any, ...], kwargs: Dict[str, Any]):
         self.runtime.scene_stats.clear()

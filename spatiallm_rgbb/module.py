@@ -56,15 +56,18 @@ class RGBBAdapterModule(nn.Module):
         self.handles: List[Any] = []
 
     def _apply(self, fn, *args, **kwargs):
-        """Follow device moves but keep float32, like the host keeps its point backbone.
+        """Follow every conversion except a change of floating dtype: the plugin stays float32.
 
-        ``model.to(torch.bfloat16)`` / ``model.half()`` would otherwise round the plugin's weights; the conversion
-        is probed on a 1-element tensor and only its device is applied.
+        ``model.to(torch.bfloat16)`` / ``model.half()`` would otherwise round the plugin's weights, as they would the
+        host's point backbone (which SpatialLM re-casts to float32 on every call). The conversion is probed on a
+        1-element float32 tensor; if it changes the dtype, only its device move is applied.
         """
         ref = self.code_stem.weight if hasattr(self, "code_stem") else None
         if ref is None:
             return super()._apply(fn, *args, **kwargs)
         probe = fn(torch.zeros(1, dtype=torch.float32, device=ref.device))
+        if probe.dtype == torch.float32:
+            return super()._apply(fn, *args, **kwargs)
         device = probe.device
         return super()._apply(lambda t: t.to(device=device), *args, **kwargs)
 

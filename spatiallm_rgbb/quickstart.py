@@ -38,7 +38,7 @@ def run_quickstart(out_dir: Optional[str] = None, steps: int = 4, seed: int = 0,
     spatiallm_rgbb.print_trainable_parameters(model) if verbose else None
 
     # 2. a small room coloured from its layout (oracle RGBB), preprocessed like SpatialLM
-    room = tiny_room(step=0.08, seed=seed)
+    room = tiny_room(step=0.12, seed=seed)
     records = [SceneRecord(f"room_{i}", points=room.points, colors=room.colors, layout=room.layout_text) for i in range(2)]
     dataset = LayoutDataset(records, tokenizer, code_source="oracle")
     sample = dataset[0]

@@ -6,7 +6,8 @@
 2. :class:`~spatiallm_rgbb.hooks.feature.StemCodeHook` - forward hook on the backbone's stem Linear;
 3. :class:`~spatiallm_rgbb.hooks.shift.SemanticShiftHook` - forward hook on the backbone (first in line);
 4. the adapter's read-only capture hook on the final encoder stage;
-5. :class:`~spatiallm_rgbb.hooks.loss.RegularizerLossHook` - forward pre-hook and forward hook on the host.
+5. :class:`~spatiallm_rgbb.hooks.loss.RegularizerLossHook` - wraps the host's ``forward`` (accelerate-style,
+   restored on removal), since libraries such as peft < 0.14 call ``model.forward`` directly.
 
 Nothing of the host is replaced or resized: ``unwrap`` removes every hook and the ``rgbb`` module and leaves the
 state dict exactly as it was.
@@ -145,10 +146,9 @@ def attach(model: nn.Module, config: RGBBConfig) -> RGBBAdapterModule:
         handles.append(backbone.register_forward_hook(SemanticShiftHook(adapter, runtime, plugin.shift, config), prepend=True))
     else:
         handles.append(backbone.register_forward_hook(_FramePopHook(runtime), prepend=True))
-    handles.extend(adapter.attach(backbone, runtime.capture_stage_batch))
+    handles.extend(adapter.attach(backbone, runtime))
     loss_hook = RegularizerLossHook(runtime, config, model)
-    handles.append(model.register_forward_pre_hook(loss_hook.before, with_kwargs=True))
-    handles.append(model.register_forward_hook(loss_hook.after, with_kwargs=True))
+    handles.append(loss_hook.attach(model))
     return plugin
 
 
@@ -169,7 +169,7 @@ def unwrap(model: nn.Module) -> nn.Module:
     if not is_wrapped(model):
         raise ValueError(f"{type(model).__name__} is not wrapped with spatiallm_rgbb")
     plugin: RGBBAdapterModule = getattr(model, PLUGIN_ATTR)
-    for handle in plugin.handles:
+    for handle in reversed(plugin.handles):
         handle.remove()
     plugin.handles.clear()
     plugin.runtime.frames.clear()

@@ -74,8 +74,10 @@ def test_unwrap_removes_every_hook_and_restores_state_and_logits(host, prompt, s
     rgbb.wrap(host)
     assert _hook_counts(host) != hooks_before
     _logits(host, prompt, append_groups(scene["rows"], scene["groups"]))
+    assert "forward" in host.__dict__  # the loss hook wraps forward (accelerate-style)
     rgbb.unwrap(host)
     assert not hasattr(host, "rgbb")
+    assert "forward" not in host.__dict__  # the class's forward again
     assert _hook_counts(host) == hooks_before
     state_after = host.state_dict()
     assert list(state_after) == list(state_before)
@@ -84,6 +86,36 @@ def test_unwrap_removes_every_hook_and_restores_state_and_logits(host, prompt, s
     torch.testing.assert_close(_logits(host, prompt, scene["rows"]), logits_before, atol=0, rtol=0)
     with pytest.raises(ValueError, match="not wrapped"):
         rgbb.unwrap(host)
+
+
+def test_loss_hook_fires_when_a_library_calls_forward_directly(host, prompt, scene):
+    """peft < 0.14 tuners call ``model.forward(...)``, bypassing module hooks; the regularizers must still apply."""
+    import inspect
+
+    rgbb.wrap(host, rgbb.RGBBConfig(lambda_ratio=1.0))
+    assert "point_clouds" in inspect.signature(host.forward).parameters  # Trainer / generate read the signature
+    rows = append_groups(scene["rows"], scene["groups"])[None]
+    host.train()
+    out = host.forward(**prompt, point_clouds=rows, labels=prompt["input_ids"].clone())
+    terms = rgbb.last_loss_terms(host)
+    assert float(out.loss) != float(terms["loss_ar"]) and "loss_ratio" in terms
+
+
+def test_a_deep_copy_of_a_wrapped_model_runs_its_own_plugin(host, prompt, scene):
+    import copy
+
+    rgbb.wrap(host)
+    twin = copy.deepcopy(host)
+    with torch.no_grad():
+        rgbb.get_plugin(twin).code_stem.weight.normal_()  # (a constant would vanish in the stem LayerNorm)
+    rows = append_groups(scene["rows"], scene["groups"])
+    a, b = _logits(host, prompt, rows), _logits(twin, prompt, rows)
+    assert (a - b).abs().max() > 1e-4  # the twin's forward used the twin's (changed) plugin
+    host.train(), twin.train()
+    twin(**prompt, point_clouds=rows[None], labels=prompt["input_ids"].clone())
+    assert rgbb.last_loss_terms(twin) and not rgbb.last_loss_terms(host)
+    rgbb.unwrap(twin)
+    assert "forward" not in twin.__dict__ and rgbb.is_wrapped(host)
 
 
 def test_wrap_twice_raises_and_wrap_returns_the_same_object(host):

@@ -43,6 +43,7 @@ class BenchConfig:
         seeds: model seeds (init + data order); ``multi_seed`` variants use all of them, the others the first.
     Inference / controls:
         max_new_tokens: greedy decoding budget per scene (None: longest train/test answer + 25 %, + 16).
+        run_controls: decode the controls' conditions on the variants that have them.
         perturb_fraction: share of points re-coloured by the colour-perturbation control.
         intensities: the intensity sweep (1.0 is the plain evaluation and is not repeated).
     Execution:
@@ -77,6 +78,7 @@ class BenchConfig:
     seeds: Tuple[int, ...] = (0, 1, 2)
 
     max_new_tokens: Optional[int] = None
+    run_controls: bool = True
     perturb_fraction: float = DEFAULT_PERTURB_FRACTION
     intensities: Tuple[float, ...] = DEFAULT_INTENSITIES
 

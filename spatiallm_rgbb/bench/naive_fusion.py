@@ -21,7 +21,8 @@ host (``host.naive_fusion``, so the Trainer trains it) with two removable hooks 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Dict, List, Optional, Sequence
+import weakref
+from typing import Any, Callable, Dict, List, Optional
 
 import torch
 from torch import nn
@@ -86,7 +87,7 @@ class NaiveFusion(nn.Module):
         self.base_in_channels = int(base_in_channels)
         self._handles: List[Any] = []
         self._frames: List[Optional[Dict[str, torch.Tensor]]] = []
-        self._host: Optional[nn.Module] = None
+        self._host_ref: Optional[Callable[[], Optional[nn.Module]]] = None  # weak: the host owns this module
 
     # ------------------------------------------------------------------------------------------ hooks
     def _before(self, module: nn.Module, args: tuple):
@@ -138,7 +139,7 @@ class NaiveFusion(nn.Module):
     # ------------------------------------------------------------------------------------------ install
     def attach(self, host: nn.Module, backbone_attr: str = "point_backbone") -> "NaiveFusion":
         """Register on ``host`` as ``host.naive_fusion`` and hook its point encoder; returns self."""
-        if self._host is not None:
+        if self.host is not None:
             raise ValueError("this NaiveFusion is already attached; call remove() first")
         if hasattr(host, FUSION_ATTR):
             raise ValueError(f"{type(host).__name__} already has a {FUSION_ATTR!r} attribute")
@@ -151,8 +152,13 @@ class NaiveFusion(nn.Module):
         # prepend: the fused tokens are what any later hook (e.g. swap_backbone's token-tensor hook) sees
         self._handles.append(backbone.register_forward_pre_hook(self._before, prepend=True))
         self._handles.append(backbone.register_forward_hook(self._after, prepend=True))
-        self._host = host
+        self._host_ref = weakref.ref(host)
         return self
+
+    @property
+    def host(self) -> Optional[nn.Module]:
+        """The host this fusion is attached to (None when detached)."""
+        return self._host_ref() if self._host_ref is not None else None
 
     def remove(self) -> None:
         """Remove both hooks and the ``host.naive_fusion`` module (the host is then exactly as before)."""
@@ -160,9 +166,10 @@ class NaiveFusion(nn.Module):
             h.remove()
         self._handles.clear()
         self._frames.clear()
-        if self._host is not None and getattr(self._host, FUSION_ATTR, None) is self:
-            delattr(self._host, FUSION_ATTR)
-        self._host = None
+        host = self.host
+        if host is not None and getattr(host, FUSION_ATTR, None) is self:
+            delattr(host, FUSION_ATTR)
+        self._host_ref = None
 
 
 def attach_naive_fusion(

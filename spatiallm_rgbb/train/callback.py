@@ -82,7 +82,9 @@ class RGBBLoggingCallback(TrainerCallback):
         self._signature: Optional[inspect.Signature] = None
         self._pending: List[torch.Tensor] = []
         self._acc: Optional[torch.Tensor] = None
-        self._config = None
+        self._host_calls = 0
+        self._last_recorded: Any = None
+        self._warned = False
 
     # ------------------------------------------------------------------------------------------ capture
     def _capture(self, module: nn.Module, args: tuple, kwargs: dict, output: Any) -> None:
@@ -95,7 +97,13 @@ class RGBBLoggingCallback(TrainerCallback):
         terms = last_loss_terms(module)
         if "loss_ar" not in terms:
             return
-        share = RegularizerLossHook._micro_batch_share(labels, kwargs.get("num_items_in_batch"))
+        share = terms.get("share", None)
+        if share is None:
+            share = RegularizerLossHook._micro_batch_share(labels, kwargs.get("num_items_in_batch"))
+        self._record(terms, share)
+        self._last_recorded = get_plugin(module).runtime.last_terms
+
+    def _record(self, terms: Dict[str, Any], share: Any) -> None:
         ar = terms["loss_ar"].detach().float().reshape(())
         device = ar.device
         w = torch.as_tensor(share, dtype=torch.float32, device=device).detach().reshape(())
@@ -112,6 +120,30 @@ class RGBBLoggingCallback(TrainerCallback):
         row[9] = 1.0
         self._pending.append(row)
 
+    def _check_bypass(self) -> None:
+        """Host forwards that skipped module hooks (a PEFT tuner calling ``model.forward`` directly, peft < 0.14):
+        fall back to the last terms, weighted by the share the loss hook reports (1 when it reports none)."""
+        runtime = get_plugin(self._host).runtime
+        calls = int(runtime.calls.get("host", 0))
+        ran, self._host_calls = calls - self._host_calls, calls
+        if ran <= 0 or self._pending or not self._host.training:
+            return
+        terms = dict(runtime.last_terms)
+        if "loss_ar" not in terms or self._last_recorded is runtime.last_terms:
+            return
+        if not self._warned:
+            import warnings
+
+            warnings.warn(
+                "RGBBLoggingCallback: the host's forward hooks did not run (a PEFT tuner calling model.forward "
+                "directly, peft < 0.14?); logging the last micro-batch of each step only. "
+                "spatiallm_rgbb.train.route_tuner_through_call(model) restores per-micro-batch logging.",
+                stacklevel=2,
+            )
+            self._warned = True
+        self._record(terms, terms.get("share", 1.0))
+        self._last_recorded = runtime.last_terms
+
     def _flush(self) -> None:
         if not self._pending:
             return
@@ -125,7 +157,7 @@ class RGBBLoggingCallback(TrainerCallback):
             raise ValueError("RGBBLoggingCallback needs the model in on_train_begin (the Trainer passes it)")
         self._remove_hook()
         self._host = find_wrapped_host(model)
-        self._config = get_plugin(self._host).config
+        self._host_calls = int(get_plugin(self._host).runtime.calls.get("host", 0))
         try:
             self._signature = inspect.signature(self._host.forward)
         except (TypeError, ValueError):
@@ -136,12 +168,19 @@ class RGBBLoggingCallback(TrainerCallback):
         return control
 
     def on_substep_end(self, args, state, control, **kwargs):
-        self._flush()
+        self._step_done()
         return control
 
     def on_step_end(self, args, state, control, **kwargs):
-        self._flush()
+        self._step_done()
         return control
+
+    def _step_done(self) -> None:
+        if self._host is None:
+            return
+        self._check_bypass()
+        self._host_calls = int(get_plugin(self._host).runtime.calls.get("host", 0))
+        self._flush()
 
     def on_log(self, args, state, control, logs=None, **kwargs):
         if logs is None or "loss" not in logs or self._handle is None:

@@ -1,0 +1,119 @@
+"""``spatiallm-rgbb bench``: the synthetic ablation benchmark in one command.
+
+    spatiallm-rgbb bench --quick                     # smoke run, a few minutes
+    spatiallm-rgbb bench --out docs/bench/real       # the real run (see docs/bench/README.md for its cost)
+    spatiallm-rgbb bench --data my_scenes --variants raw full   # the same ablation on your own folder
+
+A data folder of your own needs the synthetic layout: ``pcd/<id>.ply``, ``layout/<id>.txt`` (metric SpatialLM
+layout), ``labels/<id>.npy`` (per-point group ids 0 other, 1 furniture, 2 wall, 3 opening), ``split.csv``
+(``scene_id,split``) and optionally ``metadata.csv`` (``id``, ``num_points`` for the low-support slice).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from typing import List, Optional
+
+from .config import BenchConfig
+from .variants import VARIANTS
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the ``bench`` subcommand to ``subparsers``."""
+    p = subparsers.add_parser(
+        "bench",
+        help="synthetic ablation benchmark: train/evaluate every variant (raw, RGBB, full, controls, Utonia swap)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_arguments(p)
+    return p
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="smoke run (few scenes, few steps, one seed): a few minutes")
+    p.add_argument("--out", default=None, help="results folder (default rgbb_bench, or rgbb_bench_quick with --quick)")
+    p.add_argument("--data", default=None, help="an existing scene folder to use instead of generating one")
+    p.add_argument("--scenes", type=int, default=None, help="number of scenes to generate")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="model seeds (multi-seed rows use all)")
+    p.add_argument("--variants", nargs="+", default=None, choices=[v.name for v in VARIANTS], metavar="NAME",
+                   help=f"variants to run (default all): {' '.join(v.name for v in VARIANTS)}")
+    p.add_argument("--steps", type=int, default=None, help="training steps per variant")
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--num-bins", type=int, default=None, help="host num_bins (grid and layout bins: 32 m / num_bins)")
+    p.add_argument("--max-test-scenes", type=int, default=None)
+    p.add_argument("--max-new-tokens", type=int, default=None)
+    p.add_argument("--jobs", type=int, default=None, help="parallel worker processes (default 1)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads per process (default 1)")
+    p.add_argument("--lr", type=float, default=None, help="learning rate (every variant)")
+    p.add_argument("--no-controls", action="store_true", help="skip the inference-only controls")
+    p.add_argument("--report-only", action="store_true", help="rebuild the report from finished tasks, train nothing")
+
+
+def config_from_args(args: argparse.Namespace) -> BenchConfig:
+    """The :class:`BenchConfig` the arguments describe (preset, then the given overrides)."""
+    changes = {}
+    for arg, name in (("data", "data_dir"), ("scenes", "n_scenes"), ("steps", "steps"), ("batch_size", "batch_size"),
+                      ("num_bins", "num_bins"), ("max_test_scenes", "max_test_scenes"),
+                      ("max_new_tokens", "max_new_tokens"), ("jobs", "jobs"), ("threads", "threads")):
+        value = getattr(args, arg, None)
+        if value is not None:
+            changes[name] = value
+    if getattr(args, "lr", None) is not None:
+        changes["learning_rate"] = args.lr
+    if getattr(args, "no_controls", False):
+        changes["run_controls"] = False
+    if args.seeds is not None:
+        changes["seeds"] = tuple(args.seeds)
+    if args.variants is not None:
+        changes["variants"] = tuple(args.variants)
+    if args.quick:
+        return BenchConfig.quick(out_dir=args.out or "rgbb_bench_quick", **changes)
+    return BenchConfig.real(out_dir=args.out or "rgbb_bench", **changes)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark (or rebuild its report); 0 when every task finished, 1 otherwise."""
+    from .run import run_bench
+
+    try:
+        cfg = config_from_args(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    argv = getattr(args, "_argv", None)
+    if argv is not None:
+        command = "spatiallm-rgbb bench " + " ".join(shlex.quote(a) for a in argv)
+    else:  # called through the package CLI: sys.argv holds the whole command line
+        command = "spatiallm-rgbb " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    if args.report_only:
+        from .run import rebuild_report
+
+        try:
+            paths = rebuild_report(cfg, command=command.strip())
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(f"report: {paths['markdown']}")
+        return 0
+    try:
+        bench = run_bench(cfg, command=command.strip())
+    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    failed = [t for t in bench["tasks"] if t.get("status") != "ok"]
+    print(f"report: {bench['report']['markdown']}")
+    return 1 if failed else 0
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """``python -m spatiallm_rgbb.bench`` / ``examples/ablation_bench.py`` entry point."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(prog="spatiallm-rgbb bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    args = p.parse_args(argv)
+    args._argv = argv
+    return run(args)

@@ -1,0 +1,75 @@
+"""The benchmark's columns: a flat summary of one :func:`spatiallm_rgbb.eval.evaluate` result.
+
+Keys (all floats in [0, 1] or None when the evaluated scenes hold nothing of that kind):
+
+* ``wall_f1@0.25`` ... ``window_f1@0.5``: layout F1 per class (SpatialLM protocol: thin-plane 2D IoU);
+* ``layout_f1@0.25`` / ``@0.5``: mean over wall, door, window; ``box_f1@0.25`` / ``@0.5``: mean over box classes;
+* ``layout_miss@0.25`` / ``box_miss@0.25``: class-mean share of GT elements left unmatched at IoU 0.25;
+  ``opening_miss@0.25``: doors and windows pooled;
+* slices (not mutually exclusive, boundary ties included): ``thin_recall@0.5`` (GT doors/windows with width <=
+  Q1, share matched at 2D IoU 0.5), ``cluttered_box_f1@0.25`` (scenes with furniture count >= Q3),
+  ``lowsupport_box_f1@0.25`` (scenes with point count <= Q1);
+* ``valid_line_rate``: share of generated non-empty lines that parse as layout entities (added by the runner).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Mapping, Optional, Tuple
+
+LAYOUT_CLASSES = ("wall", "door", "window")
+
+# (key, short column label) in table order
+METRICS: Tuple[Tuple[str, str], ...] = (
+    ("wall_f1@0.25", "Wall F1@.25"),
+    ("wall_f1@0.5", "Wall F1@.5"),
+    ("door_f1@0.25", "Door F1@.25"),
+    ("door_f1@0.5", "Door F1@.5"),
+    ("window_f1@0.25", "Win F1@.25"),
+    ("window_f1@0.5", "Win F1@.5"),
+    ("layout_f1@0.25", "Layout F1@.25"),
+    ("layout_f1@0.5", "Layout F1@.5"),
+    ("box_f1@0.25", "Box F1@.25"),
+    ("box_f1@0.5", "Box F1@.5"),
+    ("layout_miss@0.25", "Layout Miss@.25"),
+    ("opening_miss@0.25", "Opening Miss@.25"),
+    ("box_miss@0.25", "Box Miss@.25"),
+)
+SLICE_METRICS: Tuple[Tuple[str, str], ...] = (
+    ("thin_recall@0.5", "Thin openings: recall@.5 (2D)"),
+    ("cluttered_box_f1@0.25", "Cluttered: box F1@.25"),
+    ("lowsupport_box_f1@0.25", "Low support: box F1@.25"),
+)
+# metrics where lower is better
+LOWER_IS_BETTER = frozenset({"layout_miss@0.25", "opening_miss@0.25", "box_miss@0.25"})
+HEADLINE_METRICS = ("layout_f1@0.25", "layout_f1@0.5", "box_f1@0.25", "box_f1@0.5", "opening_miss@0.25")
+
+
+def _get(d: Mapping[str, Any], *path: str) -> Optional[float]:
+    cur: Any = d
+    for p in path:
+        if not isinstance(cur, Mapping) or p not in cur:
+            return None
+        cur = cur[p]
+    return None if cur is None else float(cur)
+
+
+def summary_metrics(result: Mapping[str, Any]) -> Dict[str, Optional[float]]:
+    """The flat benchmark columns (module docstring) from an ``evaluate(...)`` result with slices."""
+    out: Dict[str, Optional[float]] = {}
+    per_class = result["per_class"]
+    for name in LAYOUT_CLASSES:
+        for t in ("0.25", "0.5"):
+            out[f"{name}_f1@{t}"] = _get(per_class, name, f"f1@{t}")
+    for t in ("0.25", "0.5"):
+        out[f"layout_f1@{t}"] = _get(result, "mean", "layout", f"f1@{t}")
+        out[f"box_f1@{t}"] = _get(result, "mean", "boxes", f"f1@{t}")
+    out["layout_miss@0.25"] = _get(result, "mean", "layout", "miss@0.25")
+    out["box_miss@0.25"] = _get(result, "mean", "boxes", "miss@0.25")
+    gt = sum(int(per_class[n]["num_gt"]) for n in ("door", "window"))
+    tp = sum(int(per_class[n]["tp@0.25"]) for n in ("door", "window"))
+    out["opening_miss@0.25"] = (gt - tp) / gt if gt else None
+    slices = result.get("slices") or {}
+    out["thin_recall@0.5"] = _get(slices, "thin_openings", "per_class", "opening", "recall@0.5")
+    out["cluttered_box_f1@0.25"] = _get(slices, "cluttered", "mean", "boxes", "f1@0.25")
+    out["lowsupport_box_f1@0.25"] = _get(slices, "low_support", "mean", "boxes", "f1@0.25")
+    return out

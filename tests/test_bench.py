@@ -1,0 +1,170 @@
+"""The synthetic ablation benchmark: variants, naive fusion, controls, decoding, report, and a --quick smoke run."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import spatiallm_rgbb
+from spatiallm_rgbb.bench import BenchConfig, get_variants
+from spatiallm_rgbb.bench.naive_fusion import FUSION_ATTR, attach_naive_fusion, pooled_grid_coords
+from spatiallm_rgbb.bench.report import aggregate, compare
+from spatiallm_rgbb.bench.run import decode_to_layout, random_code_control
+from spatiallm_rgbb.models.reference import build_reference_host
+
+
+# ---------------------------------------------------------------------------------------------- variants
+def test_variants_differ_only_in_what_they_ablate():
+    base = spatiallm_rgbb.RGBBConfig().to_dict()
+    full = get_variants(["full"])[0].rgbb_config().to_dict()
+    assert full == base  # the full variant gets the package defaults, no tuning of its own
+    for name, field in (("no_ratio", "lambda_ratio"), ("no_budget", "lambda_budget"), ("no_entropy", "lambda_entropy")):
+        cfg = get_variants([name])[0].rgbb_config().to_dict()
+        assert cfg[field] == 0.0 and base[field] > 0
+        assert {k for k in cfg if cfg[k] != base[k]} == {field}
+    noshift = get_variants(["rgbb_noshift"])[0].rgbb_config()
+    assert noshift.use_shift is False
+    random = get_variants(["random_code"])[0]
+    assert random.rgbb_config().to_dict() == base and random.code == "random"
+    raw = get_variants(["raw"])[0]
+    assert raw.rgbb_config() is None and not raw.uses_code
+    with pytest.raises(ValueError, match="unknown benchmark variants"):
+        get_variants(["raw", "nope"])
+
+
+def test_random_code_control_keeps_counts_and_is_fixed_per_scene():
+    groups = np.repeat(np.arange(4), [50, 30, 15, 5])
+    ctrl = random_code_control("test")
+    a, b, c = ctrl(groups, 3), ctrl(groups, 3), ctrl(groups, 4)
+    assert np.array_equal(np.bincount(a, minlength=4), [50, 30, 15, 5])
+    assert np.array_equal(a, b)  # the same scene gets the same random code every time (train epochs, seeds)
+    assert not np.array_equal(a, c) and not np.array_equal(a, groups)
+
+
+# ---------------------------------------------------------------------------------------------- naive fusion
+def _host_and_rows(seed: int = 0, n: int = 300):
+    model, tok = build_reference_host("tiny", seed=seed, point_overrides={"num_bins": 320})
+    g = torch.Generator().manual_seed(seed)
+    grid = torch.randint(0, 60, (n, 3), generator=g)
+    xyz = grid.float() * 0.1
+    rgb = torch.rand(n, 3, generator=g) * 2 - 1
+    groups = torch.randint(0, 4, (n,), generator=g)
+    code = torch.zeros(n, 3)
+    code[groups > 0, groups[groups > 0] - 1] = 1.0
+    rows = torch.cat([grid.float(), xyz, rgb, code], dim=1)
+    ids = tok("<|point_start|><|point_pad|><|point_end|>wall", add_special_tokens=False, return_tensors="pt")["input_ids"]
+    return model, ids, rows
+
+
+def test_naive_fusion_starts_as_raw_uses_the_code_and_removes_cleanly():
+    model, ids, rows = _host_and_rows()
+    keys = set(model.state_dict())
+    with torch.no_grad():
+        raw = model(input_ids=ids, point_clouds=rows[None, :, :9]).logits
+    fusion = attach_naive_fusion(model, seed=1)
+    assert getattr(model, FUSION_ATTR) is fusion
+    with torch.no_grad():
+        fused = model(input_ids=ids, point_clouds=rows[None]).logits
+    assert torch.equal(raw, fused)  # zero-initialised output projection: training starts from the raw model
+    with torch.no_grad():
+        fusion.out.weight.normal_(0, 0.5)
+        a = model(input_ids=ids, point_clouds=rows[None]).logits
+        flipped = rows.clone()
+        flipped[:, 9:] = flipped[:, 9:].roll(1, dims=1)
+        b = model(input_ids=ids, point_clouds=flipped[None]).logits
+    assert not torch.allclose(a, b)  # the semantic tokens carry the code
+    with pytest.raises(ValueError, match="expected 6 .* or 9"):
+        model(input_ids=ids, point_clouds=rows[None, :, :11])
+    fusion.remove()
+    assert not hasattr(model, FUSION_ATTR) and set(model.state_dict()) == keys
+    assert not model.point_backbone._forward_hooks and not model.point_backbone._forward_pre_hooks
+    with torch.no_grad():
+        assert torch.equal(model(input_ids=ids, point_clouds=rows[None, :, :9]).logits, raw)
+
+
+def test_naive_fusion_tokens_line_up_with_the_host_tokens():
+    model, _, rows = _host_and_rows(n=500)
+    fusion = attach_naive_fusion(model, seed=0)
+    data = {"coord": rows[:, 3:6], "grid_coord": rows[:, :3].int(), "batch": torch.zeros(len(rows), dtype=torch.long)}
+    host_grid = pooled_grid_coords(model.point_backbone, {**data, "feat": rows[:, 3:9]})
+    sem_grid = pooled_grid_coords(fusion.encoder, {**data, "feat": rows[:, 9:12]})
+    assert host_grid.shape[0] < len(rows)  # pooling happened
+    assert torch.equal(host_grid, sem_grid)
+    assert fusion.encoder.enc_channels[-1] == model.point_backbone.enc_channels[-1] // 2
+
+
+# ---------------------------------------------------------------------------------------------- decoding
+def test_decode_to_layout_undoes_bins_and_shift():
+    text = "wall_0=Wall(10,20,0,40,20,0,25,2)\nbbox_0=Bbox(chair,5,5,3,160,8,8,16)\nnot a line"
+    layout, parsed, total = decode_to_layout(text, np.array([1.0, 2.0, 0.5]), 320, "s")
+    w = layout.walls[0]
+    assert (parsed, total) == (2, 3)
+    assert math.isclose(w.ax, 10 * 0.1 + 1.0) and math.isclose(w.ay, 20 * 0.1 + 2.0) and math.isclose(w.az, 0.5)
+    assert math.isclose(w.bx, 5.0) and math.isclose(w.height, 25 / 320 * 25.6)
+    b = layout.bboxes[0]
+    assert math.isclose(b.position_z, 3 * 0.1 + 0.5) and math.isclose(b.scale_z, 16 / 320 * 20.0)
+    assert math.isclose(b.angle_z, 160 / 320 * 2 * 6.2832 - 6.2832, abs_tol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------- report
+def _task(variant, seed, f1, cond="base"):
+    metrics = {"layout_f1@0.25": f1, "box_f1@0.25": None}
+    return {"status": "ok", "variant": variant, "seed": seed, "parameters": {"trainable": 10, "plugin": 1},
+            "train": {"train_time_s": 2.0, "final_loss": 1.0},
+            "conditions": {cond: {"metrics": metrics, "control": None,
+                                  "generation": {"latency_s": 0.5, "prefill_s": 0.1, "new_tokens_mean": 9,
+                                                 "truncated": 0}}}}
+
+
+def test_aggregate_and_seed_spread_verdicts():
+    tasks = [_task("full", s, v) for s, v in enumerate([0.50, 0.52, 0.54])]
+    tasks += [_task("raw", s, v) for s, v in enumerate([0.30, 0.31, 0.35])]
+    tasks += [_task("rgbb_noshift", s, v) for s, v in enumerate([0.49, 0.55, 0.50])]
+    tasks += [_task("no_ratio", 0, 0.51)]
+    rows = aggregate({"tasks": tasks, "config": {}})
+    full = rows["full"]["metrics"]["layout_f1@0.25"]
+    assert full["n"] == 3 and math.isclose(full["mean"], 0.52) and math.isclose(full["std"], 0.02)
+    assert rows["full"]["metrics"]["box_f1@0.25"]["mean"] is None
+    c = compare(rows, "full", "raw", "layout_f1@0.25")
+    assert math.isclose(c["diff"], 0.20) and c["verdict"] == "beyond seed spread"
+    assert compare(rows, "full", "rgbb_noshift", "layout_f1@0.25")["verdict"] == "within seed spread"
+    single = compare(rows, "full", "no_ratio", "layout_f1@0.25")
+    assert single["spread_from_full"] is False and math.isclose(single["spread"], 0.02)
+    assert compare(rows, "full", "missing", "layout_f1@0.25") is None
+
+
+# ---------------------------------------------------------------------------------------------- smoke run
+@pytest.mark.slow
+def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
+    from spatiallm_rgbb.bench.run import run_bench
+    from spatiallm_rgbb.cli import build_parser
+
+    args = build_parser().parse_args(["bench", "--quick", "--out", str(tmp_path / "x")])
+    assert args._run.__module__ == "spatiallm_rgbb.bench.command" and args.quick
+
+    cfg = BenchConfig.quick(str(tmp_path / "bench"), n_scenes=6, split=(0.67, 0.0, 0.33), max_test_scenes=1,
+                            steps=2, batch_size=2, warmup_steps=0, max_new_tokens=8, seeds=(0, 1),
+                            variants=("raw", "full", "naive_fusion"), intensities=(0.5,))
+    bench = run_bench(cfg, log=lambda s: None)
+    assert [t["status"] for t in bench["tasks"]] == ["ok"] * 5  # raw x2, full x2, naive x1
+    data = json.loads((tmp_path / "bench" / "results.json").read_text())
+    rows = data["rows"]
+    assert set(rows) == {"raw", "full", "full@perturb", "full@intensity_0.5", "naive_fusion"}
+    assert rows["raw"]["seeds"] == [0, 1] and rows["naive_fusion"]["seeds"] == [0]
+    assert rows["full"]["trainable"] > rows["raw"]["trainable"] and rows["raw"]["plugin_params"] == 0
+    assert data["reference"]["gt_quantized"]["layout_f1@0.25"] == pytest.approx(1.0)
+    for key in ("layout_f1@0.25", "box_f1@0.5", "thin_recall@0.5", "lowsupport_box_f1@0.25"):
+        assert key in rows["full"]["metrics"]
+    md = (tmp_path / "bench" / "results.md").read_text()
+    assert "Honesty" in md and "Smoke run" in md
+    plots = tmp_path / "bench" / "plots"
+    assert (plots / "control_strength.png").is_file() and (plots / "layout_f1_at_0.25.png").is_file()
+    full_result = tmp_path / "bench" / "runs" / "full" / "seed0" / "result.json"
+    stamp = full_result.stat().st_mtime_ns
+    again = run_bench(cfg, log=lambda s: None)  # finished tasks are reused, nothing retrained
+    assert full_result.stat().st_mtime_ns == stamp
+    assert again["tasks"][0]["train"] == bench["tasks"][0]["train"]

@@ -1,0 +1,168 @@
+"""RGBBLoggingCallback with the stock Trainer: logged terms, their sum, averaging, callback order, accumulation."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from transformers import TrainerCallback
+
+import spatiallm_rgbb as rgbb
+from spatiallm_rgbb.hooks.loss import RegularizerLossHook
+from spatiallm_rgbb.train import RGBBCheckpointCallback, RGBBLoggingCallback, add_rgbb_callbacks
+
+from ddp_worker import TEST_LAMBDAS, build_host, make_dataset, make_samples, make_trainer, train_logs
+
+KEYS = ("loss_total", "loss_ar", "loss_ratio", "loss_budget", "entropy", "routing_furniture", "routing_wall",
+        "routing_opening")
+
+
+class Probe(TrainerCallback):
+    """Records the keys of every training log it is shown (stands in for a TensorBoard / W&B callback)."""
+
+    def __init__(self):
+        self.seen = []
+
+    def on_log(self, args, state, control, logs=None, **kwargs):
+        if logs and "loss" in logs:
+            self.seen.append(dict(logs))
+
+
+def _check_sum(row, lam=TEST_LAMBDAS):
+    expected = (row["loss_ar"] + lam["lambda_ratio"] * row["loss_ratio"] + lam["lambda_budget"] * row["loss_budget"]
+                - lam["lambda_entropy"] * row["entropy"])
+    assert row["loss_total"] == pytest.approx(expected, rel=1e-6, abs=1e-6)
+
+
+def test_terms_are_logged_add_up_to_the_trainer_loss_and_reach_later_callbacks(tmp_path):
+    host = build_host()
+    before, after = Probe(), Probe()
+    trainer = make_trainer(host, make_dataset(make_samples(6, lengths=(1, 2, 3))), str(tmp_path),
+                           callbacks=[before, RGBBLoggingCallback(), after], max_steps=3)
+    trainer.train()
+    rows = train_logs(trainer)
+    assert [r["step"] for r in rows] == [1, 2, 3]
+    for r in rows:
+        assert all(k in r for k in KEYS), sorted(r)
+        _check_sum(r)
+        # the Trainer's own loss is the same quantity (4.46 rounds it to 4 decimals)
+        assert r["loss_total"] == pytest.approx(r["loss"], abs=6e-5)
+        assert r["loss_ratio"] > 0 and r["loss_budget"] > 0
+        assert 0.0 < r["entropy"] <= math.log(3) + 1e-6
+        assert r["routing_furniture"] + r["routing_wall"] + r["routing_opening"] == pytest.approx(1.0, abs=1e-5)
+    # the regularizers moved the total away from L_AR
+    assert all(abs(r["loss_total"] - r["loss_ar"]) > 1e-3 for r in rows)
+    # a callback listed before the logging callback never sees the keys, one after it does
+    assert before.seen and not any("loss_ar" in s for s in before.seen)
+    assert len(after.seen) == 3 and all("loss_ar" in s for s in after.seen)
+    # the hook is removed when training ends
+    assert not any(isinstance(getattr(h, "__self__", None), RGBBLoggingCallback)
+                   for h in host._forward_hooks.values())
+
+
+def test_add_rgbb_callbacks_puts_them_before_reporting_callbacks(tmp_path):
+    trainer = make_trainer(build_host(), make_dataset(make_samples(2)), str(tmp_path), callbacks=[Probe()])
+    added = add_rgbb_callbacks(trainer)
+    assert [type(c) for c in added] == [RGBBLoggingCallback, RGBBCheckpointCallback]
+    assert trainer.callback_handler.callbacks[: len(added)] == added
+
+
+def test_values_are_averaged_over_the_steps_since_the_last_log(tmp_path):
+    samples = make_samples(8, lengths=(1, 2))
+    runs = {}
+    for every in (1, 2):
+        trainer = make_trainer(build_host(), make_dataset(samples), str(tmp_path / f"log{every}"),
+                               callbacks=[RGBBLoggingCallback()], max_steps=4, logging_steps=every)
+        trainer.train()
+        runs[every] = train_logs(trainer)
+    one, two = runs[1], runs[2]
+    assert [r["step"] for r in two] == [2, 4]
+    for i, r in enumerate(two):
+        pair = one[2 * i: 2 * i + 2]
+        for key in KEYS:
+            assert r[key] == pytest.approx((pair[0][key] + pair[1][key]) / 2, rel=1e-6, abs=1e-7), key
+        _check_sum(r)
+
+
+def _record_items(host):
+    seen = []
+
+    def hook(module, args, kwargs):
+        seen.append((kwargs.get("num_items_in_batch"), kwargs["labels"]))
+
+    host.register_forward_pre_hook(hook, with_kwargs=True)
+    return seen
+
+
+def test_gradient_accumulation_num_items_and_regularizer_shares(tmp_path):
+    """What the Trainer passes as num_items_in_batch, and that the loss hook's shares add up to one per step."""
+    host = build_host()
+    seen = _record_items(host)
+    trainer = make_trainer(host, make_dataset(make_samples(4, lengths=(1, 3))), str(tmp_path),
+                           callbacks=[RGBBLoggingCallback()], per_device_train_batch_size=1,
+                           gradient_accumulation_steps=2, max_steps=2)
+    trainer.train()
+    assert len(seen) == 4
+    for window in (seen[0:2], seen[2:4]):
+        items = [w[0] for w in window]
+        # transformers 4.46 passes a Python int, 5.x a 0-d tensor; both count labels[..., 1:] over the window
+        assert all(isinstance(n, (int, torch.Tensor)) for n in items)
+        counted = sum(int((lab[..., 1:] != -100).sum()) for _, lab in window)
+        assert all(int(n) == counted for n in items)
+        shares = [float(RegularizerLossHook._micro_batch_share(lab, n)) for n, lab in window]
+        assert shares[0] != pytest.approx(shares[1])  # unequal answers: unequal shares
+        assert sum(shares) == pytest.approx(1.0, abs=1e-6)
+    for r in train_logs(trainer):
+        _check_sum(r)
+        assert r["loss_total"] == pytest.approx(r["loss"], abs=6e-5)
+
+
+def test_accumulating_two_micro_batches_equals_one_batch_of_two(tmp_path):
+    """Equal-length answers: batch 1 x accumulation 2 trains exactly like batch 2 (regularizers included)."""
+    samples = make_samples(4, lengths=(1,))
+    hosts, logs = [], []
+    for name, kwargs in (("ga", dict(per_device_train_batch_size=1, gradient_accumulation_steps=2)),
+                         ("bs", dict(per_device_train_batch_size=2))):
+        host = build_host()
+        trainer = make_trainer(host, make_dataset(samples), str(tmp_path / name), callbacks=[RGBBLoggingCallback()],
+                               max_steps=2, **kwargs)
+        trainer.train()
+        hosts.append(host)
+        logs.append(train_logs(trainer))
+    for a, b in zip(*logs):
+        for key in KEYS:
+            assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
+    pa, pb = dict(hosts[0].named_parameters()), dict(hosts[1].named_parameters())
+    moved = 0.0
+    for k in pa:
+        torch.testing.assert_close(pa[k], pb[k], atol=1e-5, rtol=0)
+    plugin0 = rgbb.get_plugin(hosts[0])
+    moved = float(plugin0.code_stem.weight.abs().sum())
+    assert moved > 0  # training happened (the code columns start at zero)
+
+
+class _DirectForwardWrapper(torch.nn.Module):
+    """Calls the host's ``forward`` directly, as peft 0.13's tuners do: module hooks of the host never run."""
+
+    def __init__(self, host):
+        super().__init__()
+        self.inner = host
+
+    def forward(self, input_ids=None, attention_mask=None, labels=None, point_clouds=None, **loss_kwargs):
+        return self.inner.forward(input_ids=input_ids, attention_mask=attention_mask, labels=labels,
+                                  point_clouds=point_clouds, **loss_kwargs)
+
+
+def test_forwards_that_skip_module_hooks_are_still_logged_with_a_warning(tmp_path):
+    model = _DirectForwardWrapper(build_host())
+    trainer = make_trainer(model, make_dataset(make_samples(4, lengths=(1, 2))), str(tmp_path),
+                           callbacks=[RGBBLoggingCallback()], max_steps=2)
+    with pytest.warns(UserWarning, match="forward hooks did not run"):
+        trainer.train()
+    rows = train_logs(trainer)
+    assert len(rows) == 2
+    for r in rows:
+        assert all(k in r for k in KEYS)
+        _check_sum(r)
+        assert r["loss_total"] == pytest.approx(r["loss"], abs=6e-5)
