@@ -94,18 +94,7 @@ class BackboneAdapter:
         Every per-point tensor (first dim n) is indexed, ``offset`` is dropped (the encoder rebuilds it from
         ``batch``), ``batch`` is reset to zeros and ``coord`` is kept (rotary embeddings use metric coordinates).
         """
-        n = self.num_points(data)
-        out = {}
-        for key, value in data.items():
-            if key == "offset":
-                continue
-            if isinstance(value, torch.Tensor) and value.dim() > 0 and value.shape[0] == n:
-                out[key] = value[mask]
-            else:
-                out[key] = value
-        count = int(mask.sum())
-        out["batch"] = torch.zeros(count, dtype=torch.long, device=data["feat"].device)
-        return out
+        return self.batched_subsets(data, [mask])
 
     def batched_subsets(self, data: Mapping, masks: List[torch.Tensor]) -> dict:
         """Several subsets of ``data`` as one call: subset i becomes scene i (``batch`` = i), ``offset`` dropped."""

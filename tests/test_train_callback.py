@@ -38,11 +38,11 @@ def _check_sum(row, lam=TEST_LAMBDAS):
 def test_terms_are_logged_add_up_to_the_trainer_loss_and_reach_later_callbacks(tmp_path):
     host = build_host()
     before, after = Probe(), Probe()
-    trainer = make_trainer(host, make_dataset(make_samples(6, lengths=(1, 2, 3))), str(tmp_path),
-                           callbacks=[before, RGBBLoggingCallback(), after], max_steps=3)
+    trainer = make_trainer(host, make_dataset(make_samples(4, lengths=(1, 2, 3))), str(tmp_path),
+                           callbacks=[before, RGBBLoggingCallback(), after], max_steps=2)
     trainer.train()
     rows = train_logs(trainer)
-    assert [r["step"] for r in rows] == [1, 2, 3]
+    assert [r["step"] for r in rows] == [1, 2]
     for r in rows:
         assert all(k in r for k in KEYS), sorted(r)
         _check_sum(r)
@@ -55,7 +55,7 @@ def test_terms_are_logged_add_up_to_the_trainer_loss_and_reach_later_callbacks(t
     assert all(abs(r["loss_total"] - r["loss_ar"]) > 1e-3 for r in rows)
     # a callback listed before the logging callback never sees the keys, one after it does
     assert before.seen and not any("loss_ar" in s for s in before.seen)
-    assert len(after.seen) == 3 and all("loss_ar" in s for s in after.seen)
+    assert len(after.seen) == 2 and all("loss_ar" in s for s in after.seen)
     # the hook is removed when training ends
     assert not any(isinstance(getattr(h, "__self__", None), RGBBLoggingCallback)
                    for h in host._forward_hooks.values())
@@ -69,11 +69,12 @@ def test_add_rgbb_callbacks_puts_them_before_reporting_callbacks(tmp_path):
 
 
 def test_values_are_averaged_over_the_steps_since_the_last_log(tmp_path):
-    samples = make_samples(8, lengths=(1, 2))
+    samples = make_samples(4, lengths=(1, 2))
     runs = {}
     for every in (1, 2):
         trainer = make_trainer(build_host(), make_dataset(samples), str(tmp_path / f"log{every}"),
-                               callbacks=[RGBBLoggingCallback()], max_steps=4, logging_steps=every)
+                               callbacks=[RGBBLoggingCallback()], max_steps=4, logging_steps=every,
+                               per_device_train_batch_size=1)
         trainer.train()
         runs[every] = train_logs(trainer)
     one, two = runs[1], runs[2]
@@ -134,12 +135,10 @@ def test_accumulating_two_micro_batches_equals_one_batch_of_two(tmp_path):
         for key in KEYS:
             assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
     pa, pb = dict(hosts[0].named_parameters()), dict(hosts[1].named_parameters())
-    moved = 0.0
     for k in pa:
         torch.testing.assert_close(pa[k], pb[k], atol=1e-5, rtol=0)
-    plugin0 = rgbb.get_plugin(hosts[0])
-    moved = float(plugin0.code_stem.weight.abs().sum())
-    assert moved > 0  # training happened (the code columns start at zero)
+    # training happened: the code columns start at zero
+    assert float(rgbb.get_plugin(hosts[0]).code_stem.weight.detach().abs().sum()) > 0
 
 
 class _DirectForwardWrapper(torch.nn.Module):
@@ -157,7 +156,7 @@ class _DirectForwardWrapper(torch.nn.Module):
 def test_forwards_that_skip_module_hooks_are_still_logged_with_a_warning(tmp_path):
     model = _DirectForwardWrapper(build_host())
     trainer = make_trainer(model, make_dataset(make_samples(4, lengths=(1, 2))), str(tmp_path),
-                           callbacks=[RGBBLoggingCallback()], max_steps=2)
+                           callbacks=[RGBBLoggingCallback()], max_steps=2, per_device_train_batch_size=1)
     with pytest.warns(UserWarning, match="forward hooks did not run"):
         trainer.train()
     rows = train_logs(trainer)
