@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..codes import NUM_CODE_CHANNELS, validate_codes
+from ..codes import NUM_CODE_CHANNELS, codes_are_valid, validate_codes
 from .state import CallFrame, RGBBRuntime
 
 
@@ -50,7 +50,7 @@ class CodeInputHook:
             codes, new_args = None, None
         elif width == base + NUM_CODE_CHANNELS:
             codes = feat[:, base:].float()
-            if not inner:  # filtered passes re-use the already validated code
+            if not inner and not codes_are_valid(codes):  # filtered passes re-use the validated code
                 validate_codes(codes, where="point_clouds code columns (the last 3 feat columns)")
             new_args = (self.adapter.with_feat(data, feat[:, :base]),) + tuple(args[1:])
         else:

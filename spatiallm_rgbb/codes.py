@@ -123,6 +123,13 @@ def code_violations(codes: ArrayLike) -> dict:
     }
 
 
+def codes_are_valid(codes: torch.Tensor) -> bool:
+    """One fused check (a single host sync) that every (N, 3) row is black or one channel in (0, 1]."""
+    nonzero = codes != 0  # NaN != 0 is True, so NaN rows fail the range test below
+    in_range = (codes >= 0) & (codes <= 1)
+    return bool((in_range.all(dim=1) & (nonzero.sum(dim=1) <= 1)).all())
+
+
 def validate_codes(codes: ArrayLike, where: str = "RGBB code") -> None:
     """Raise a ValueError if any code row is not a valid RGBB code.
 

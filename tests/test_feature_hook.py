@@ -112,3 +112,25 @@ def test_append_codes_keeps_nan_padding_rows_whole():
 def test_every_quarter_step_code_is_exact_in_bfloat16():
     values = torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0])
     assert torch.equal(values.to(torch.bfloat16).float(), values)
+
+
+def test_fused_code_check_agrees_with_the_detailed_validation():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from spatiallm_rgbb.codes import codes_are_valid
+
+    values = st.sampled_from([0.0, 0.25, 1.0, -0.5, 1.5, float("nan")])
+
+    @settings(max_examples=200, deadline=None)
+    @given(st.lists(st.tuples(values, values, values), min_size=1, max_size=6))
+    def check(rows):
+        codes = torch.tensor(rows, dtype=torch.float32)
+        try:
+            validate_codes(codes)
+            detailed = True
+        except ValueError:
+            detailed = False
+        assert codes_are_valid(codes) == detailed
+
+    check()
