@@ -25,6 +25,8 @@ downloaded, and prints PASS / FAIL per check:
   8  prototype_passes="auto" picks "separate" for Sonata without flash attention ("batched" with flash), and the
      max abs prototype difference batched vs separate is measured
   9  save_adapter / wrap(adapter=...) round trip on the real host
+  10 a bfloat16 host (inference.py's torch_dtype): plugin stays float32, all-black logits unchanged (runs last:
+     it casts the host)
 
 Facts this script works around, each printed when it applies (see --no-cpu-workarounds):
 
@@ -46,7 +48,6 @@ import argparse
 import contextlib
 import importlib
 import json
-import math
 import os
 import platform
 import sys
@@ -54,7 +55,7 @@ import tempfile
 import time
 import traceback
 import types
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 import torch
@@ -85,8 +86,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=1, help="torch threads (spconv's CPU build is wrong with > 1)")
     p.add_argument("--points", type=int, default=1400, help="raw points of the main test scene (before voxel sampling)")
     p.add_argument("--patch-size", type=int, default=48, help="Sonata enc_patch_size of every stage")
-    p.add_argument("--small-group", type=int, default=20,
-                   help="opening points kept in check 8's second scene (a group smaller than the patch size)")
+    p.add_argument("--small-groups", default="20,70",
+                   help="check 8 also runs the scene with only this many opening points (door first, the rest black): "
+                        "fewer than the patch size, and a smaller grid extent (comma-separated)")
     p.add_argument("--projector", default="linear", choices=["linear", "mlp"], help="SpatialLM's projector type")
     p.add_argument("--order", default="z,z-trans,hilbert,hilbert-trans", help="Sonata serialization orders")
     p.add_argument("--seed", type=int, default=0)
@@ -122,7 +124,7 @@ def _version(name: str) -> str:
     except Exception:
         try:
             mod = importlib.import_module(name.replace("-", "_"))
-            return str(getattr(mod, "__version__", "?")) + f" ({getattr(mod, '__file__', '?')})"
+            return f"{getattr(mod, '__version__', 'no package metadata')} (module at {getattr(mod, '__file__', '?')})"
         except Exception:
             return "not installed"
 
@@ -291,15 +293,19 @@ class Ctx:
         self.pc_base = t(rows_a)[None]                                      # (1, N, 9)
         self.pc_black = t(spatiallm_rgbb.append_codes(rows_a, np.zeros((len(rows_a), 3), np.float32)))[None]
         self.pc_col = t(spatiallm_rgbb.append_groups(rows_a, groups_a))[None]  # (1, N, 12)
-        # the same scene with only a few opening points (the rest black): a group smaller than the patch size
-        small = groups_a.copy()
-        opening = np.flatnonzero(small == 3)
-        small[opening[args.small_group:]] = 0
-        self.groups_small = small
-        self.pc_col_small = t(spatiallm_rgbb.append_groups(rows_a, small))[None]
+        # the same scene with only a few opening points (door first, the rest black)
+        self.small_scenes = {}
+        opening = np.flatnonzero(groups_a == 3)
+        for k in (int(x) for x in args.small_groups.split(",") if x.strip()):
+            small = groups_a.copy()
+            small[opening[k:]] = 0
+            name = f"opening{int((small == 3).sum())}"
+            self.small_scenes[name] = t(spatiallm_rgbb.append_groups(rows_a, small))[None]
         n = max(len(rows_a), len(rows_b))
         pad = lambda r: np.concatenate([r, np.full((n - len(r), r.shape[1]), np.nan, np.float32)])  # noqa: E731
         self.pc2_base = t(np.stack([pad(rows_a), pad(rows_b)]))
+        self.pc2_col = t(np.stack([pad(spatiallm_rgbb.append_groups(r, g)) for r, g in
+                                   ((rows_a, groups_a), (rows_b, groups_b))]))
         self.pc2_black = t(np.stack([pad(spatiallm_rgbb.append_codes(r, np.zeros((len(r), 3), np.float32)))
                                      for r in (rows_a, rows_b)]))
         ids = PROMPT + TARGET
@@ -352,6 +358,7 @@ class Ctx:
 
     # ---- plugin
     def wrap(self, **config):
+        torch.manual_seed(self.seed + 17)  # the plugin's own initialisation draws from the global RNG
         self.rgbb.wrap(self.host, self.rgbb.RGBBConfig(**config) if config else None)
         return self.rgbb.get_plugin(self.host)
 
@@ -393,10 +400,13 @@ def check_1_detect(c: Ctx) -> str:
     expect(plugin.base_in_channels == c.pc["in_channels"] == stem.in_features,
            f"base_in_channels {plugin.base_in_channels}, stem in_features {stem.in_features}")
     expect(plugin.stem_width == c.pc["enc_channels"][0], f"stem width {plugin.stem_width}")
-    expect(plugin.token_width == c.pc["enc_channels"][-1] == c.host.point_proj.in_features,
-           f"token width {plugin.token_width}, projector in_features {c.host.point_proj.in_features}")
-    return (f"adapter={plugin.adapter_name} ({type(c.host.point_backbone).__module__}.{type(c.host.point_backbone).__name__}), "
-            f"stem {stem.in_features}->{stem.out_features}, tokens {plugin.token_width}->{c.host.point_proj.out_features}")
+    linears = [m for m in c.host.point_proj.modules() if isinstance(m, torch.nn.Linear)]
+    expect(plugin.token_width == c.pc["enc_channels"][-1] == linears[0].in_features,
+           f"token width {plugin.token_width}, projector in_features {linears[0].in_features}")
+    cls = type(c.host.point_backbone)
+    return (f"adapter={plugin.adapter_name} ({cls.__module__}.{cls.__name__}), "
+            f"stem {stem.in_features}->{stem.out_features}, tokens {plugin.token_width}->{linears[-1].out_features} "
+            f"({type(c.host.point_proj).__name__} projector)")
 
 
 def check_2_black(c: Ctx) -> str:
@@ -428,7 +438,11 @@ def check_3_colour(c: Ctx) -> str:
     col = c.projector_input(c.pc_col)
     d_init = maxdiff(col, black)
     c.randomize_plugin()
-    d_rand = maxdiff(c.projector_input(c.pc_col), c.projector_input(c.pc_black))
+    single = c.projector_input(c.pc_col)
+    d_rand = maxdiff(single, c.projector_input(c.pc_black))
+    # a NaN-padded batch of two coloured scenes: scene A's projector input is the one it gets alone
+    pair = c.projector_input(c.pc2_col)
+    d_pair = maxdiff(pair[: single.shape[0]], single)
     c.unwrap_if_wrapped()
     # (b) known answer: code columns == a real Sonata with in_channels + 3 whose stem holds [W_base | W_code]
     c.wrap(use_shift=False)
@@ -447,21 +461,30 @@ def check_3_colour(c: Ctx) -> str:
     rows = c.pc_col[0]
     data = {"coord": rows[:, 3:6].float(), "grid_coord": rows[:, :3].int(), "feat": rows[:, 3:].float(),
             "batch": torch.zeros(rows.shape[0], dtype=torch.long, device=c.device)}
+    plain = dict(data)
+    plain["feat"] = data["feat"][:, : c.pc["in_channels"]]
     with torch.no_grad():
         torch.manual_seed(c.seed)
         hooked = c.host.point_backbone(dict(data))
         torch.manual_seed(c.seed)
         widened = wide(dict(data))
+        torch.manual_seed(c.seed)
+        no_code = c.host.point_backbone(plain)
     d_wide = maxdiff(hooked, widened)
+    d_code = maxdiff(hooked, no_code)
     scale = float(widened.abs().max())
     c.numbers["check3"] = {"projector_input_change_zero_init": d_init, "projector_input_change_random_plugin": d_rand,
-                           "hooked_vs_widened_stem_max_abs": d_wide, "token_abs_max": scale}
+                           "batch2_scene_a_vs_alone": d_pair, "hooked_vs_widened_stem_max_abs": d_wide,
+                           "code_effect_on_tokens": d_code, "token_abs_max": scale}
     expect(d_init > 1e-6, f"coloured input left the projector input unchanged at init (max diff {d_init:.3g})")
     expect(d_rand > 1e-6, f"coloured input left the projector input unchanged (random plugin, {d_rand:.3g})")
+    expect(d_pair <= TOL, f"scene A in a coloured batch of two differs from scene A alone by {d_pair:.3g}")
     expect(tuple(hooked.shape) == tuple(widened.shape), f"token shapes {tuple(hooked.shape)} vs {tuple(widened.shape)}")
+    expect(d_code > 1e-4, f"the code columns did not change the tokens (max diff {d_code:.3g}): the hook is inert")
     expect(d_wide <= TOL * max(1.0, scale), f"feature hook vs widened-stem Sonata: max diff {d_wide:.3g}")
-    return (f"projector input moved by {d_init:.3g} (init plugin) / {d_rand:.3g} (random plugin); feature hook == "
-            f"widened-stem Sonata to {d_wide:.1e} (tokens up to {scale:.3g})")
+    return (f"projector input moved by {d_init:.3g} (init plugin) / {d_rand:.3g} (random plugin); scene A in a "
+            f"coloured batch of 2 == alone ({d_pair:.1e}); feature hook == "
+            f"widened-stem Sonata to {d_wide:.1e} (the code moves tokens by {d_code:.3g}, tokens up to {scale:.3g})")
 
 
 def _loss_with(c: Ctx, param: torch.Tensor, value: torch.Tensor) -> float:
@@ -486,7 +509,8 @@ def check_4_train(c: Ctx) -> str:
         expect(k in terms, f"last_loss_terms lacks {k!r} (has {sorted(terms)})")
     recomposed = (terms["loss_ar"] + cfg.lambda_ratio * terms["loss_ratio"] + cfg.lambda_budget * terms["loss_budget"]
                   - cfg.lambda_entropy * terms["entropy"])
-    expect(abs(float(recomposed) - float(loss)) <= 1e-5, f"loss {float(loss)} != L_AR + regularizers {float(recomposed)}")
+    expect(abs(float(recomposed) - float(loss.detach())) <= 1e-5,
+           f"loss {float(loss.detach())} != L_AR + regularizers {float(recomposed)}")
     expect(float(terms["loss"]) == float(loss.detach()), "last_loss_terms()['loss'] is not the returned loss")
     try:
         loss.backward()
@@ -518,16 +542,19 @@ def check_4_train(c: Ctx) -> str:
     direction = g / max(gnorm, 1e-30)
     results = []
     for eps in (3e-2, 1e-2):
-        fd = (_loss_with(c, w, w.detach() + eps * direction) - _loss_with(c, w, w.detach() - eps * direction)) / (2 * eps)
+        up = _loss_with(c, w, w.detach() + eps * direction)
+        down = _loss_with(c, w, w.detach() - eps * direction)
+        fd = (up - down) / (2 * eps)
         results.append((eps, fd, abs(fd - gnorm) / max(gnorm, 1e-12)))
     best = min(r[2] for r in results)
-    c.numbers["check4"] = {"loss": float(loss), "terms": {k: (v.tolist() if torch.is_tensor(v) else v)
+    c.numbers["check4"] = {"loss": float(loss.detach()), "terms": {k: (v.tolist() if torch.is_tensor(v) else v)
                                                            for k, v in terms.items()},
                            "zero_grad_params_at_init": zero, "backbone_params_with_grad": backbone_grads,
                            "code_stem_grad_norm": gnorm,
                            "finite_difference": [{"eps": e, "fd": f, "rel_err": r} for e, f, r in results]}
-    expect(best <= 5e-2, f"code-stem gradient {gnorm:.4g} vs finite differences {[(e, round(f, 6)) for e, f, _ in results]}")
-    return (f"loss {float(loss):.4f} = L_AR {float(terms['loss_ar']):.4f} + regularizers; grads reach "
+    expect(best <= 5e-2,
+           f"code-stem gradient {gnorm:.4g} vs finite differences {[(e, round(f, 6)) for e, f, _ in results]}")
+    return (f"loss {float(loss.detach()):.4f} = L_AR {float(terms['loss_ar']):.4f} + regularizers; grads reach "
             f"{sum(1 for _ in plugin.parameters())} rgbb tensors (zero by construction: {len(zero)}); "
             f"code-stem grad |g|={gnorm:.3g} vs finite difference rel err {best:.1e}")
 
@@ -553,7 +580,8 @@ def check_5_generate(c: Ctx) -> str:
     expect(attn == "sdpa", f"the host runs attention {attn!r}, expected 'sdpa'")
     expect(tuple(gen.shape) == (1, len(PROMPT) + 4), f"generate returned shape {tuple(gen.shape)}")
     expect(calls == 1, f"generate called the point encoder {calls} times (expected 1, the prefill)")
-    expect(int(gen[0, len(PROMPT)]) == int(first), f"first generated token {int(gen[0, len(PROMPT)])} != forward argmax {int(first)}")
+    expect(int(gen[0, len(PROMPT)]) == int(first),
+           f"first generated token {int(gen[0, len(PROMPT)])} != forward argmax {int(first)}")
     return f"generated {gen[0, len(PROMPT):].tolist()} with {attn}; encoder called once; first token == forward argmax"
 
 
@@ -608,22 +636,32 @@ def check_7_freezing(c: Ctx) -> str:
     return "; ".join(rows)
 
 
-def _prototypes(c: Ctx, passes: str, seed: int, shuffle: bool):
+def _prototypes(c: Ctx, passes: str, seed: int, shuffle: bool, pc: Optional[torch.Tensor] = None,
+                first_order: Optional[str] = None):
+    """(3, C) prototypes, (n_tokens, C) projector input and the number of filtered encoder calls of one forward.
+
+    ``shuffle=False`` turns Sonata's ``shuffle_orders`` off for this forward (order index 0 is then always the first
+    order); ``first_order`` moves that serialization order to the front of Sonata's ``order`` list meanwhile.
+    """
     plugin = c.wrap(prototype_passes=passes)
     c.randomize_plugin(seed=5)
     seen = []
     h = plugin.shift.register_forward_pre_hook(lambda m, a: seen.append(a[1].detach().clone()))
-    saved = {}
-    for name, m in c.host.point_backbone.named_modules():
-        if hasattr(m, "shuffle_orders"):
-            saved[name] = m.shuffle_orders
+    backbone = c.host.point_backbone
+    saved = {name: m.shuffle_orders for name, m in backbone.named_modules() if hasattr(m, "shuffle_orders")}
+    saved_order = list(backbone.order)
+    for name, m in backbone.named_modules():
+        if name in saved:
             m.shuffle_orders = m.shuffle_orders and shuffle
+    if first_order is not None:
+        backbone.order = [first_order] + [o for o in saved_order if o != first_order]
     before = plugin.runtime.calls["filtered"]
     try:
-        proj = c.projector_input(c.pc_col, seed=seed)
+        proj = c.projector_input(c.pc_col if pc is None else pc, seed=seed)
     finally:
         h.remove()
-        for name, m in c.host.point_backbone.named_modules():
+        backbone.order = saved_order
+        for name, m in backbone.named_modules():
             if name in saved:
                 m.shuffle_orders = saved[name]
     calls = plugin.runtime.calls["filtered"] - before
@@ -638,25 +676,35 @@ def check_8_auto(c: Ctx) -> str:
     invariant = detect_adapter(c.host.point_backbone).batch_invariant(c.host.point_backbone)
     present = int(sum((c.groups_a == g).any() for g in (1, 2, 3)))
     _, _, auto_calls = _prototypes(c, "auto", c.seed, True)
+    auto_mode = "batched" if auto_calls == 1 and present > 1 else "separate"
     sep, sep_proj, sep_calls = _prototypes(c, "separate", c.seed, True)
     bat, bat_proj, bat_calls = _prototypes(c, "batched", c.seed, True)
     sep_other_seed, _, _ = _prototypes(c, "separate", c.seed + 1, True)
-    sep_ns, sep_ns_proj, _ = _prototypes(c, "separate", c.seed, False)
-    bat_ns, bat_ns_proj, _ = _prototypes(c, "batched", c.seed, False)
     scale = float(sep.abs().max())
-    per_group = lambda a, b: [round(float((a[k] - b[k]).abs().max()), 8) for k in range(3)]  # noqa: E731
+    per_group = lambda a, b: [float(f"{float((a[k] - b[k]).abs().max()):.3g}") for k in range(3)]  # noqa: E731
+    # deterministic comparison (shuffle_orders off), with each serialization order in turn at index 0, on the main
+    # scene and on the scene whose opening group is small (fewer points than the patch size, smaller grid extent)
+    deterministic = {}
+    for scene, pc in [("main", c.pc_col)] + list(c.small_scenes.items()):
+        for order in dict.fromkeys(c.pc["order"]):
+            s_, s_proj, _ = _prototypes(c, "separate", c.seed, False, pc, first_order=order)
+            b_, b_proj, _ = _prototypes(c, "batched", c.seed, False, pc, first_order=order)
+            deterministic[f"{scene}/{order}"] = {"prototype_max_abs": maxdiff(b_, s_), "per_group": per_group(b_, s_),
+                                                 "projector_input_max_abs": maxdiff(b_proj, s_proj)}
+    worst_key = max(deterministic, key=lambda k: deterministic[k]["prototype_max_abs"])
+    worst = deterministic[worst_key]["prototype_max_abs"]
     nums = {
-        "batch_invariant": bool(invariant), "flash": bool(c.flash), "present_groups": present,
+        "batch_invariant": bool(invariant), "flash": bool(c.flash), "present_groups": present, "auto_mode": auto_mode,
         "filtered_calls": {"auto": auto_calls, "separate": sep_calls, "batched": bat_calls},
         "prototype_abs_max": scale,
         "batched_vs_separate_shuffle_on": maxdiff(bat, sep),
         "batched_vs_separate_shuffle_on_per_group": per_group(bat, sep),
-        "separate_seed_vs_seed+1_shuffle_on": maxdiff(sep_other_seed, sep),
-        "batched_vs_separate_shuffle_off": maxdiff(bat_ns, sep_ns),
-        "batched_vs_separate_shuffle_off_per_group": per_group(bat_ns, sep_ns),
-        "projector_input_batched_vs_separate_shuffle_off": maxdiff(bat_ns_proj, sep_ns_proj),
         "projector_input_batched_vs_separate_shuffle_on": maxdiff(bat_proj, sep_proj),
-        "group_points": c.numbers["scene_a_group_counts"], "enc_patch_size": c.pc["enc_patch_size"],
+        "separate_seed_vs_seed+1_shuffle_on": maxdiff(sep_other_seed, sep),
+        "batched_vs_separate_shuffle_off": deterministic,
+        "worst_shuffle_off": {"case": worst_key, "prototype_max_abs": worst},
+        "group_points": c.numbers["scene_a_group_counts"],
+        "enc_patch_size": c.pc["enc_patch_size"], "order": c.pc["order"],
     }
     c.numbers["check8"] = nums
     expect(invariant == bool(c.flash), f"batch_invariant says {invariant} for Sonata with enable_flash={c.flash}")
@@ -664,10 +712,15 @@ def check_8_auto(c: Ctx) -> str:
     expect(auto_calls == want, f"auto ran {auto_calls} filtered encoder calls, expected {want} "
                                f"({'batched' if c.flash else 'separate'})")
     expect(sep_calls == present and bat_calls == 1, f"separate ran {sep_calls}, batched {bat_calls} calls")
-    return (f"auto -> {'batched' if auto_calls == 1 and present > 1 else 'separate'} ({auto_calls} filtered calls); "
-            f"max |proto batched - separate| = {nums['batched_vs_separate_shuffle_on']:.3g} (shuffle on), "
-            f"{nums['batched_vs_separate_shuffle_off']:.3g} (shuffle off); seed-to-seed (separate) "
-            f"{nums['separate_seed_vs_seed+1_shuffle_on']:.3g}; prototypes up to {scale:.3g}")
+    summary = (f"auto -> {auto_mode} ({auto_calls} filtered calls); max |proto batched - separate| "
+               f"{nums['batched_vs_separate_shuffle_on']:.3g} (shuffle on; seed-to-seed noise of separate "
+               f"{nums['separate_seed_vs_seed+1_shuffle_on']:.3g}), shuffle off worst {worst:.3g} ({worst_key}); "
+               f"prototypes up to {scale:.3g}")
+    if auto_mode == "batched":
+        expect(worst <= TOL * max(1.0, scale),
+               f"auto chose batched, but batched prototypes deviate from separate ones by {worst:.3g} ({worst_key}; "
+               "with shuffle_orders off, so not RNG): the encoder is not batch-invariant here. " + summary)
+    return summary
 
 
 def check_9_adapter_io(c: Ctx) -> str:
@@ -685,6 +738,27 @@ def check_9_adapter_io(c: Ctx) -> str:
     return f"restored adapter gives the same coloured logits (diff {d:.1e})"
 
 
+def check_10_bf16(c: Ctx) -> str:
+    """Run last: casts the host to bfloat16 (as inference.py's torch_dtype=bfloat16 does)."""
+    host = c.host.to(torch.bfloat16)
+    c.set_eval()
+    pc_base, pc_black, pc_col = (x.to(torch.bfloat16) for x in (c.pc_base, c.pc_black, c.pc_col))
+    ref = c.logits(pc_base)
+    plugin = c.wrap()
+    c.randomize_plugin()
+    host.to(torch.bfloat16)  # a cast after wrap() must leave the plugin in float32
+    dtypes = sorted({str(p.dtype) for p in plugin.parameters()})
+    d_black = maxdiff(c.logits(pc_black), ref)
+    col = c.logits(pc_col)
+    d_col = maxdiff(col, ref)
+    c.numbers["check10"] = {"plugin_dtypes": dtypes, "black_vs_unwrapped": d_black, "coloured_vs_unwrapped": d_col}
+    expect(dtypes == ["torch.float32"], f"plugin parameters are {dtypes} after host.to(bfloat16)")
+    expect(d_black == 0.0, f"bf16 all-black logits differ from the unwrapped bf16 host by {d_black:.3g}")
+    finite = bool(torch.isfinite(col).all())
+    expect(finite and d_col > 0, f"bf16 coloured logits: finite={finite}, change {d_col:.3g}")
+    return f"plugin stays float32; all-black bf16 logits identical; coloured logits finite (change {d_col:.3g})"
+
+
 CHECKS: List[tuple] = [
     ("1", "wrap() auto-detects the adapter", check_1_detect),
     ("2", "all-black input == unwrapped logits", check_2_black),
@@ -695,6 +769,7 @@ CHECKS: List[tuple] = [
     ("7", "SpatialLM freezing recipes keep rgbb trainable", check_7_freezing),
     ("8", "auto prototype mode; batched vs separate", check_8_auto),
     ("9", "save_adapter / wrap(adapter=) round trip", check_9_adapter_io),
+    ("10", "bfloat16 host (plugin stays float32)", check_10_bf16),
 ]
 
 
@@ -731,13 +806,24 @@ def main(argv=None) -> int:
     try:
         host = build_host(spl, pc, flash, device, args.seed, args.projector)
     except Exception as e:  # noqa: BLE001
-        print(f"FAIL  0  build SpatialLMQwenForCausalLM: {type(e).__name__}: {e}")
+        hint = (" (SpatialLM builds Sonata with its default enable_flash=True: install flash_attn or use --flash off)"
+                if "flash_attn" in str(e) else "")
+        print(f"FAIL  0  build SpatialLMQwenForCausalLM: {type(e).__name__}: {e}{hint}")
         traceback.print_exc()
+        print("0 passed, 1 failed")
         return 1
     print(f"== host: {type(host).__module__}.{type(host).__name__}, "
           f"{sum(p.numel() for p in host.parameters())} parameters, device {device}, flash {flash}, "
           f"attention {host.config._attn_implementation}, built in {time.time() - t0:.1f}s")
-    ctx = Ctx(args, spl, host, pc, flash, device, workarounds)
+    try:
+        ctx = Ctx(args, spl, host, pc, flash, device, workarounds)
+    except Exception as e:  # noqa: BLE001
+        hint = (" (on CPU this is spconv's CUDA-only fused bias: run without --no-cpu-workarounds)"
+                if "act and bias" in str(e) else "")
+        print(f"FAIL  0  reference forward of the unwrapped host: {type(e).__name__}: {e}{hint}")
+        traceback.print_exc()
+        print("0 passed, 1 failed")
+        return 1
     print(f"== scenes: {ctx.numbers['scene_points']} points, scene A groups {ctx.numbers['scene_a_group_counts']}")
 
     only = set(args.only.split(",")) if args.only else None

@@ -164,6 +164,7 @@ class RegularizerLossHook:
             "routing_mass": terms["routing_mass"].detach(),
             "scenes": terms["scenes"],
             "foreground_scenes": terms["foreground_scenes"].detach(),
+            "share": scale.detach() if isinstance(scale, torch.Tensor) else torch.tensor(float(scale)),
             "loss": total.detach(),
         }
         if is_tuple:

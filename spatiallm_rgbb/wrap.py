@@ -183,6 +183,7 @@ def last_loss_terms(model: nn.Module) -> Dict[str, Any]:
 
     Keys: ``loss`` (total), ``loss_ar`` (the host's own loss), ``loss_ratio``, ``loss_budget``, ``entropy``,
     ``routing_mass`` (3,) mean router weight per group (furniture, wall, opening), ``scenes``,
-    ``foreground_scenes``. Empty before the first forward with labels.
+    ``foreground_scenes``, ``share`` (the weight the regularizers got: this micro-batch's share of the label tokens
+    when the Trainer passes ``num_items_in_batch``, else 1). Empty before the first forward with labels.
     """
     return dict(get_plugin(model).runtime.last_terms)

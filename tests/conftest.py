@@ -8,7 +8,8 @@ import pytest
 import torch
 
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# one intra-op thread: the test models are tiny, and on a busy 2-core machine two threads spin-wait (~10x slower)
+torch.set_num_threads(1)
 
 from scenes import make_scene  # noqa: E402
 

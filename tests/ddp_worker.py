@@ -25,6 +25,7 @@ import torch  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from scenes import make_scene  # noqa: E402
 
+
 # large lambdas so the regularizers visibly move the total loss in tests
 TEST_LAMBDAS = dict(lambda_ratio=0.5, lambda_budget=0.3, lambda_entropy=0.1)
 _TOKENIZER = []

@@ -62,10 +62,15 @@ def test_terms_are_logged_add_up_to_the_trainer_loss_and_reach_later_callbacks(t
 
 
 def test_add_rgbb_callbacks_puts_them_before_reporting_callbacks(tmp_path):
-    trainer = make_trainer(build_host(), make_dataset(make_samples(2)), str(tmp_path), callbacks=[Probe()])
-    added = add_rgbb_callbacks(trainer)
+    reporter = Probe()  # given to the Trainer like TensorBoard / W&B: it runs before callbacks added later
+    trainer = make_trainer(build_host(), make_dataset(make_samples(2)), str(tmp_path), callbacks=[reporter],
+                           max_steps=1, per_device_train_batch_size=1)
+    added = add_rgbb_callbacks(trainer, prefix="rgbb/")
     assert [type(c) for c in added] == [RGBBLoggingCallback, RGBBCheckpointCallback]
     assert trainer.callback_handler.callbacks[: len(added)] == added
+    trainer.train()
+    assert reporter.seen and all(f"rgbb/{k}" in reporter.seen[0] for k in KEYS)
+    assert all(f"rgbb/{k}" in train_logs(trainer)[0] for k in KEYS)
 
 
 def test_values_are_averaged_over_the_steps_since_the_last_log(tmp_path):

@@ -72,11 +72,11 @@ def test_save_pretrained_of_a_wrapped_host_keeps_the_plugin_tensors(tmp_path, ti
 
 
 def test_resume_from_a_checkpoint_continues_with_identical_losses(tmp_path):
-    samples = make_samples(8, lengths=(1, 2))
+    samples = make_samples(4, lengths=(1, 2))
     callbacks = lambda: [RGBBLoggingCallback(), RGBBCheckpointCallback()]  # noqa: E731
     straight_host = build_host()
     straight = make_trainer(straight_host, make_dataset(samples), str(tmp_path / "straight"), callbacks=callbacks(),
-                            max_steps=4, save_strategy="steps", save_steps=2)
+                            max_steps=4, save_strategy="steps", save_steps=2, per_device_train_batch_size=1)
     straight.train()
     ckpt2 = tmp_path / "straight" / "checkpoint-2"
     assert (ckpt2 / ADAPTER_SUBDIR / "rgbb_config.json").is_file()
@@ -85,7 +85,7 @@ def test_resume_from_a_checkpoint_continues_with_identical_losses(tmp_path):
 
     resumed_host = build_host()
     resumed = make_trainer(resumed_host, make_dataset(samples), str(tmp_path / "resumed"), callbacks=callbacks(),
-                           max_steps=4, save_strategy="steps", save_steps=2)
+                           max_steps=4, save_strategy="steps", save_steps=2, per_device_train_batch_size=1)
     resumed.train(resume_from_checkpoint=str(ckpt2))
     a = {r["step"]: r for r in train_logs(straight)}
     b = {r["step"]: r for r in train_logs(resumed)}
@@ -95,10 +95,11 @@ def test_resume_from_a_checkpoint_continues_with_identical_losses(tmp_path):
     pa, pb = dict(straight_host.named_parameters()), dict(resumed_host.named_parameters())
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
 
-    # save_adapter output from the last checkpoint, host built from its config.json (Auto classes), config from
-    # the rgbb_adapter/ folder the callback wrote: a fresh host wrapped with it gives the trained model's logits
-    out = adapter_from_checkpoint(tmp_path / "straight" / "checkpoint-4", tmp_path / "adapter")
-    fresh = rgbb.wrap(build_host(wrap=False), adapter=out)
+    # save_adapter output from the last checkpoint (host built from its config.json through the Auto classes, config
+    # from the rgbb_adapter/ folder the callback wrote); the checkpoint's host weights + that adapter = the trained model
+    ckpt4 = tmp_path / "straight" / "checkpoint-4"
+    out = adapter_from_checkpoint(ckpt4, tmp_path / "adapter")
+    fresh = rgbb.wrap(SpatialLMLikeForCausalLM.from_pretrained(str(ckpt4)), adapter=out)
     inputs = _inputs()
     torch.testing.assert_close(_logits(fresh, inputs), _logits(straight_host, inputs), atol=0, rtol=0)
 

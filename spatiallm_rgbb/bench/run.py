@@ -287,9 +287,9 @@ def train_model(model, dataset, collator, cfg: BenchConfig, seed: int, work_dir:
     from transformers.trainer_callback import PrinterCallback
 
     trainer.remove_callback(PrinterCallback)  # the loss history goes to result.json instead of stdout
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     trainer.train()
-    elapsed = time.perf_counter() - t0
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     history = []
     for row in trainer.state.log_history:
         if "loss" in row and "step" in row:
@@ -303,6 +303,7 @@ def train_model(model, dataset, collator, cfg: BenchConfig, seed: int, work_dir:
     model.eval()
     return {
         "train_time_s": elapsed,
+        "train_cpu_s": cpu,
         "steps": int(trainer.state.global_step),
         "loss_history": history,
         "final_loss": float(np.mean(tail)) if tail else None,
@@ -347,6 +348,7 @@ def generate_layouts(model, dataset, records: list, tokenizer, cfg: BenchConfig,
     model.eval()
     prompt_len = len(dataset.prompt_ids)
     times, prefill, new_tokens = [], [], []
+    c0 = time.process_time()
     parsed_lines = total_lines = truncated = 0
     for i, rec in enumerate(records):
         sample = dataset[i]
@@ -382,6 +384,7 @@ def generate_layouts(model, dataset, records: list, tokenizer, cfg: BenchConfig,
         "prefill_s": float(np.mean(prefill)) if prefill else None,
         "new_tokens_mean": float(np.mean(new_tokens)) if new_tokens else None,
         "truncated": int(truncated),
+        "cpu_s": time.process_time() - c0,
         "valid_line_rate": parsed_lines / total_lines if total_lines else 0.0,
         "scenes": len(records),
     }

@@ -72,18 +72,16 @@ def reference_config(
     if size not in POINT_CONFIGS:
         raise ValueError(f"size must be one of {sorted(POINT_CONFIGS)}, got {size!r}")
     point_config = {**POINT_CONFIGS[size], **(point_overrides or {})}
-    llm = {**LLM_CONFIGS[size], **(llm_overrides or {})}
-    return SpatialLMLikeConfig(
-        point_backbone="sonata_like",
-        point_config=point_config,
-        projector=projector,
-        vocab_size=len(tokenizer),
-        bos_token_id=None,
-        eos_token_id=tokenizer.eos_token_id,
-        pad_token_id=tokenizer.pad_token_id,
+    fields = {
+        "vocab_size": len(tokenizer),
+        "bos_token_id": None,
+        "eos_token_id": tokenizer.eos_token_id,
+        "pad_token_id": tokenizer.pad_token_id,
         **point_token_ids(tokenizer),
-        **llm,
-    )
+        **LLM_CONFIGS[size],
+        **(llm_overrides or {}),
+    }
+    return SpatialLMLikeConfig(point_backbone="sonata_like", point_config=point_config, projector=projector, **fields)
 
 
 def build_reference_host(

@@ -25,6 +25,10 @@ l_e * entropy`` holds for every logged row, and ``loss_total`` equals the Traine
 Ordering matters for TensorBoard / W&B: the Trainer puts ``callbacks=[...]`` *after* its reporting callbacks, which
 then write their logs before this callback has added its keys. :func:`add_rgbb_callbacks` inserts the callback
 first; the values always reach ``trainer.state.log_history`` and the progress bar.
+
+The values are read by a forward hook on the host. Where the host's module hooks do not run (a PEFT tuner calling
+``model.forward`` directly, as peft 0.13 does unless :func:`~spatiallm_rgbb.train.route_tuner_through_call` was
+applied), the callback notices from the host's call counter, warns once and logs the last micro-batch of each step.
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 from transformers import TrainerCallback
 
-from ..adapter_io import CONFIG_NAME, PROJECTOR_PREFIX, WEIGHTS_NAME, read_adapter, save_adapter
+from ..adapter_io import CONFIG_NAME, WEIGHTS_NAME, read_adapter, save_adapter
 from ..config import RGBBConfig
 from ..module import PLUGIN_ATTR
 from ..wrap import get_plugin, unwrap, wrap
@@ -300,7 +300,6 @@ def _host_from_checkpoint(ckpt: Path) -> nn.Module:
 
 __all__ = [
     "ADAPTER_SUBDIR",
-    "PROJECTOR_PREFIX",
     "RGBBCheckpointCallback",
     "adapter_from_checkpoint",
     "allow_numpy_rng_state",

@@ -18,10 +18,10 @@ tensors. :func:`save_lora_bundle` writes both halves::
 and :func:`load_lora_bundle` restores them onto a fresh host (wrap with the saved adapter, then the LoRA weights).
 For Trainer checkpoints use :class:`~spatiallm_rgbb.train.checkpoint.RGBBCheckpointCallback`.
 
-peft 0.13's tuner ``forward`` calls ``self.model.forward(...)`` directly, which skips the host's module hooks and
-with them the plugin's loss hook (no regularizers, per-scene statistics never cleared); peft 0.22 calls
-``self.model(...)``. :func:`route_tuner_through_call` makes the older tuner do what the newer one does; both
-entry points here apply it.
+peft 0.13's tuner ``forward`` calls ``self.model.forward(...)`` directly, which skips the host's module hooks (peft
+0.22 calls ``self.model(...)``). The plugin's loss hook wraps the host's ``forward`` itself and runs either way, but
+forward hooks registered on the host (:class:`~spatiallm_rgbb.train.RGBBLoggingCallback`'s, for one) would not:
+:func:`route_tuner_through_call` makes the older tuner do what the newer one does; both entry points here apply it.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import os
 import re
 import types
 from pathlib import Path
-from typing import Any, Dict, Optional, Sequence, Union
+from typing import Any, Dict, Sequence, Union
 
 from torch import nn
 

@@ -1,0 +1,922 @@
+"""Wrapped vs unwrapped overhead of the RGBB adapter (issue 6), measured in one process on the same inputs.
+
+For every (host size, encoder) one worker process builds the host once and, for each point count and operation,
+times the SAME model object unwrapped and wrapped (``spatiallm_rgbb.wrap`` / ``unwrap`` alternate on it; the plugin
+weights are restored identically after every re-wrap) on the same input, interleaved within every repeat, with the
+order reversed on odd repeats (ABBA), after warm-up runs. Every ratio is a *paired* ratio: wrapped time of repeat i
+over unwrapped time of repeat i; the summary is the median of the paired ratios with their IQR and min-max.
+
+Measured per run:
+- ``wall_s`` / ``cpu_s``: wall-clock and process CPU time of the whole operation (CPU time is robust to other jobs
+  on a shared machine when torch runs one thread);
+- ``encoder_wall_s`` / ``encoder_cpu_s``: the outermost point-backbone call (input hook, encoder, the class-filtered
+  passes and the shift) timed by hooks around the backbone;
+- ``peak_delta_bytes``: peak memory above the pre-run level (CPU: resident set high-water mark reset through
+  ``/proc/self/clear_refs`` before each run, glibc's dynamic mmap threshold disabled in the worker so freed blocks
+  go back to the OS; CUDA: ``torch.cuda.max_memory_allocated``), and ``peak_bytes`` = model state (weights and
+  buffers) + that delta, i.e. what ``max_memory_allocated`` reports on a GPU.
+
+Operations: ``prefill`` (no-grad full host forward with the point cloud, as the first step of ``generate``),
+``train_frozen`` / ``train_full`` (one forward + backward with labels; point encoder frozen / trained, the LLM and
+projector trained in both). Variants: ``unwrapped``; ``auto`` (the exact default); ``separate`` (one encoder call
+per group); ``approx`` (``prototype_point_budget``), whose prototypes are compared to the exact ones by cosine.
+
+Run ``python benchmarks/overhead.py --help``; see benchmarks/README.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+SCHEMA = "spatiallm_rgbb.benchmarks.overhead/1"
+HOSTS = ("tiny", "spatiallm1.1")
+ENCODERS = ("sonata", "utonia")
+OPS = ("prefill", "train_frozen", "train_full")
+EXACT_VARIANTS = ("unwrapped", "auto", "separate")
+APPROX_PREFIX = "approx@"  # "approx@4096": prototype_point_budget=4096
+DEFAULT_POINTS = (10_000, 50_000, 100_000)
+DEFAULT_SCENE_SEED = 6  # synth scene with foreground fraction ~0.63-0.67 (2 rooms, 33 m^2)
+DEFAULT_BUDGETS = (2048, 8192)
+NUM_BINS = 1280
+REPO = Path(__file__).resolve().parents[1]
+# glibc: fixed mmap threshold (no dynamic raise) so freed tensors leave the resident set and the high-water mark
+# of each run is its own peak; applied to worker processes only (it must be set before the process starts).
+WORKER_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_TRIM_THRESHOLD_": "131072"}
+
+
+# ----------------------------------------------------------------------------------------------------- inputs
+@dataclass
+class BenchInput:
+    """One benchmark input: a synthetic scene voxelized like SpatialLM and subsampled to ``n_points`` rows.
+
+    Attributes:
+        n_points: N rows.
+        rows: (N, 12) float32 ``[grid(3), xyz(3) m, rgb(3), code(3)]`` (the host's rows + the RGBB code).
+        foreground_fraction: f, the fraction of rows with a non-black code.
+        group_counts: rows per group (other, furniture, wall, opening).
+        prompt_ids: (P,) long SpatialLM prompt with the point span.
+        answer_ids: (A,) long layout text of the scene + end token (training target).
+        scene_seed, points_per_m2: how the scene was generated.
+        voxels: voxels of the preprocessed scene before subsampling.
+    """
+
+    n_points: int
+    rows: torch.Tensor
+    foreground_fraction: float
+    group_counts: Dict[str, int]
+    prompt_ids: torch.Tensor
+    answer_ids: torch.Tensor
+    scene_seed: int
+    points_per_m2: float
+    voxels: int
+
+    def describe(self) -> Dict[str, Any]:
+        return {
+            "n_points": self.n_points,
+            "foreground_fraction": round(self.foreground_fraction, 4),
+            "floor_1_plus_f": round(1.0 + self.foreground_fraction, 4),
+            "group_counts": self.group_counts,
+            "scene_seed": self.scene_seed,
+            "points_per_m2": round(self.points_per_m2, 1),
+            "voxels_before_subsampling": self.voxels,
+            "prompt_tokens": int(self.prompt_ids.numel()),
+            "answer_tokens": int(self.answer_ids.numel()),
+        }
+
+
+def make_input(n_points: int, tokenizer, scene_seed: int = DEFAULT_SCENE_SEED, sample_seed: int = 0) -> BenchInput:
+    """Generate the synth scene ``scene_seed`` dense enough for ``n_points`` voxels, preprocess it, subsample.
+
+    The density is raised until the 2.5 cm voxelization holds at least ``n_points`` voxels; then ``n_points`` rows
+    are drawn uniformly without replacement (seeded) and kept in the host's row order.
+
+    Raises:
+        ValueError: ``n_points`` < 64, or the scene cannot reach ``n_points`` voxels.
+    """
+    from spatiallm_rgbb.codes import GROUP_NAMES
+    from spatiallm_rgbb.data.dataset import training_layout_text
+    from spatiallm_rgbb.data.preprocess import preprocess_point_cloud
+    from spatiallm_rgbb.models.tokenizer import build_prompt
+    from spatiallm_rgbb.synth import SceneConfig, generate_scene
+
+    n_points = int(n_points)
+    if n_points < 64:
+        raise ValueError(f"n_points must be >= 64 (the encoders need a few voxels per group), got {n_points}")
+    ppm = max(20.0, 300.0 * n_points / 50_000 * 1.2)
+    for _ in range(8):
+        scene = generate_scene(scene_seed, SceneConfig().replace(points_per_m2=ppm))
+        pre = preprocess_point_cloud(scene.points, scene.colors, groups=scene.groups, num_bins=NUM_BINS)
+        if pre.point_cloud.shape[0] >= n_points:
+            break
+        ppm *= 1.5
+    else:
+        raise ValueError(
+            f"scene {scene_seed} reaches only {pre.point_cloud.shape[0]} voxels at {ppm:.0f} points/m^2; "
+            f"asked for {n_points} points: pick a larger scene (--scene-seed) or fewer points"
+        )
+    rng = np.random.default_rng(sample_seed)
+    keep = np.sort(rng.choice(pre.point_cloud.shape[0], n_points, replace=False))
+    rows = torch.as_tensor(np.ascontiguousarray(pre.point_cloud[keep]), dtype=torch.float32)
+    groups = pre.groups[keep]
+    counts = np.bincount(groups, minlength=4)
+    prompt = tokenizer(build_prompt(tokenizer), add_special_tokens=False)["input_ids"]
+    answer = tokenizer(training_layout_text(scene.layout, pre.offset, NUM_BINS), add_special_tokens=False)["input_ids"]
+    answer += tokenizer(tokenizer.eos_token, add_special_tokens=False)["input_ids"]
+    return BenchInput(
+        n_points=n_points,
+        rows=rows,
+        foreground_fraction=float((groups > 0).mean()),
+        group_counts={name: int(c) for name, c in zip(GROUP_NAMES, counts)},
+        prompt_ids=torch.tensor(prompt, dtype=torch.long),
+        answer_ids=torch.tensor(answer, dtype=torch.long),
+        scene_seed=int(scene_seed),
+        points_per_m2=float(ppm),
+        voxels=int(pre.point_cloud.shape[0]),
+    )
+
+
+# ------------------------------------------------------------------------------------------------------- hosts
+def build_host(size: str, encoder: str, seed: int = 0):
+    """The reference host of ``size`` ("tiny" | "spatiallm1.1") with a Sonata-like or Utonia-like encoder.
+
+    Random weights (seeded); drop path 0 and no order shuffling, so every run computes the same thing.
+    Returns ``(model, tokenizer)`` in eval mode.
+    """
+    import spatiallm_rgbb as rgbb
+    from spatiallm_rgbb.models.reference import build_reference_host
+
+    if encoder not in ENCODERS:
+        raise ValueError(f"encoder must be one of {ENCODERS}, got {encoder!r}")
+    model, tokenizer = build_reference_host(size, seed=seed)
+    if encoder == "utonia":
+        from spatiallm_rgbb.models.utonia_like import utonia_like_base, utonia_like_tiny
+
+        torch.manual_seed(seed + 1)
+        module = utonia_like_base() if size == "spatiallm1.1" else utonia_like_tiny()
+        rgbb.swap_backbone(model, "utonia", module=module)
+    model.eval()
+    return model, tokenizer
+
+
+def approx_variant(budget: int) -> str:
+    """The variant name of the approximate mode with ``prototype_point_budget=budget``."""
+    if int(budget) < 1:
+        raise ValueError(f"prototype point budget must be >= 1, got {budget}")
+    return f"{APPROX_PREFIX}{int(budget)}"
+
+
+def check_variant(variant: str) -> str:
+    """``variant`` if it is "unwrapped", "auto", "separate" or "approx@<budget>"; else ValueError."""
+    if variant in EXACT_VARIANTS:
+        return variant
+    if variant.startswith(APPROX_PREFIX) and variant[len(APPROX_PREFIX):].isdigit() and int(variant[len(APPROX_PREFIX):]) >= 1:
+        return variant
+    raise ValueError(f"variant must be one of {EXACT_VARIANTS} or '{APPROX_PREFIX}<budget>', got {variant!r}")
+
+
+def variant_config(variant: str):
+    """The ``RGBBConfig`` of a wrapped variant ("auto", "separate", "approx@<budget>")."""
+    from spatiallm_rgbb import RGBBConfig
+
+    check_variant(variant)
+    if variant == "auto":
+        return RGBBConfig()
+    if variant == "separate":
+        return RGBBConfig(prototype_passes="separate")
+    if variant.startswith(APPROX_PREFIX):
+        return RGBBConfig(prototype_point_budget=int(variant[len(APPROX_PREFIX):]))
+    raise ValueError(f"{variant!r} is not a wrapped variant")
+
+
+class PrototypeCapture:
+    """Forward pre-hook on the plugin's shift module: keeps the (3, C) prototypes and (3,) presence of each call."""
+
+    def __init__(self) -> None:
+        self.items: List[Tuple[torch.Tensor, torch.Tensor]] = []
+
+    def __call__(self, module, args):
+        self.items.append((args[1].detach().float().cpu().clone(), args[2].detach().cpu().clone()))
+
+
+class VariantSwitcher:
+    """Puts one host object into a variant: unwrapped, or wrapped with that variant's config.
+
+    The plugin weights of the first wrap are saved and loaded into every later wrap, so all wrapped variants
+    compute with identical weights.
+    """
+
+    def __init__(self, model, seed: int = 0) -> None:
+        self.model = model
+        self.seed = int(seed)
+        self.state: Optional[Dict[str, torch.Tensor]] = None
+        self.current = "unwrapped"
+        self.capture = PrototypeCapture()
+
+    def set(self, variant: str) -> None:
+        import spatiallm_rgbb as rgbb
+
+        check_variant(variant)
+        if rgbb.is_wrapped(self.model):
+            rgbb.unwrap(self.model)
+        self.current = variant
+        if variant == "unwrapped":
+            return
+        torch.manual_seed(self.seed)
+        rgbb.wrap(self.model, variant_config(variant))
+        plugin = rgbb.get_plugin(self.model)
+        if self.state is None:
+            self.state = {k: v.detach().clone() for k, v in plugin.state_dict().items()}
+        else:
+            plugin.load_state_dict(self.state)
+        plugin.shift.register_forward_pre_hook(self.capture)
+
+    def calls(self) -> Dict[str, int]:
+        import spatiallm_rgbb as rgbb
+
+        if not rgbb.is_wrapped(self.model):
+            return {"backbone": 0, "filtered": 0}
+        calls = rgbb.get_plugin(self.model).runtime.calls
+        return {"backbone": int(calls["backbone"]), "filtered": int(calls["filtered"])}
+
+
+# -------------------------------------------------------------------------------------------- measurement
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class EncoderTimer:
+    """Times the outermost call of the point backbone (nested class-filtered passes included).
+
+    A forward pre-hook registered first and a forward hook registered last, so the interval covers the RGBB input
+    hook, the encoder, the shift hook's filtered passes and the shift. Register once, before any wrap.
+    """
+
+    def __init__(self, backbone: torch.nn.Module, device: torch.device) -> None:
+        self.device = device
+        self.depth = 0
+        self.wall = 0.0
+        self.cpu = 0.0
+        self.calls = 0
+        self._start = (0.0, 0.0)
+        self.handles = [
+            backbone.register_forward_pre_hook(self._pre, prepend=True),
+            backbone.register_forward_hook(self._post),
+        ]
+
+    def reset(self) -> None:
+        self.depth, self.wall, self.cpu, self.calls = 0, 0.0, 0.0, 0
+
+    def _pre(self, module, args):
+        if self.depth == 0:
+            _sync(self.device)
+            self._start = (time.perf_counter(), time.process_time())
+        self.depth += 1
+
+    def _post(self, module, args, output):
+        self.depth -= 1
+        if self.depth == 0:
+            _sync(self.device)
+            self.wall += time.perf_counter() - self._start[0]
+            self.cpu += time.process_time() - self._start[1]
+            self.calls += 1
+
+    def remove(self) -> None:
+        for h in self.handles:
+            h.remove()
+
+
+def _proc_status_kb(key: str) -> Optional[int]:
+    try:
+        text = Path("/proc/self/status").read_text()
+    except OSError:
+        return None
+    m = re.search(rf"^{key}:\s+(\d+)\s*kB", text, flags=re.M)
+    return int(m.group(1)) if m else None
+
+
+class PeakMemory:
+    """Peak memory of one run above its starting level.
+
+    CUDA: ``max_memory_allocated`` after ``reset_peak_memory_stats``. CPU (Linux): the resident-set high-water
+    mark, reset by writing 5 to ``/proc/self/clear_refs``; where that is refused, a 1 ms sampling thread.
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.method = "cuda.max_memory_allocated" if device.type == "cuda" else self._cpu_method()
+        self._sampler: Optional[threading.Thread] = None
+        self._stop = threading.Event()
+        self._sampled = 0
+
+    @staticmethod
+    def _cpu_method() -> str:
+        if _proc_status_kb("VmHWM") is None:
+            return "unavailable"
+        try:
+            Path("/proc/self/clear_refs").write_text("5")
+            return "rss_hwm_clear_refs"
+        except OSError:
+            return "rss_sampling_1ms"
+
+    def current(self) -> int:
+        if self.device.type == "cuda":
+            return int(torch.cuda.memory_allocated(self.device))
+        kb = _proc_status_kb("VmRSS")
+        return 0 if kb is None else kb * 1024
+
+    def start(self) -> int:
+        if self.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(self.device)
+        elif self.method == "rss_hwm_clear_refs":
+            Path("/proc/self/clear_refs").write_text("5")
+        elif self.method == "rss_sampling_1ms":
+            self._stop.clear()
+            self._sampled = self.current()
+
+            def sample():
+                while not self._stop.is_set():
+                    self._sampled = max(self._sampled, self.current())
+                    time.sleep(0.001)
+
+            self._sampler = threading.Thread(target=sample, daemon=True)
+            self._sampler.start()
+        return self.current()
+
+    def peak(self) -> Optional[int]:
+        if self.device.type == "cuda":
+            return int(torch.cuda.max_memory_allocated(self.device))
+        if self.method == "rss_hwm_clear_refs":
+            return _proc_status_kb("VmHWM") * 1024
+        if self.method == "rss_sampling_1ms":
+            self._stop.set()
+            self._sampler.join()
+            return max(self._sampled, self.current())
+        return None
+
+
+def state_bytes(model: torch.nn.Module) -> int:
+    """Bytes of the model's parameters and buffers (shared storage counted once)."""
+    seen, total = set(), 0
+    for t in list(model.parameters()) + list(model.buffers()):
+        key = (t.data_ptr(), t.numel())
+        if key not in seen:
+            seen.add(key)
+            total += t.numel() * t.element_size()
+    return total
+
+
+@dataclass
+class Sample:
+    """One timed run (see the module docstring for the fields' meaning)."""
+
+    wall_s: float
+    cpu_s: float
+    encoder_wall_s: float
+    encoder_cpu_s: float
+    encoder_calls: int
+    filtered_calls: int
+    peak_delta_bytes: Optional[int]
+    peak_bytes: Optional[int]
+    state_bytes: int
+    retained_bytes: Optional[int]
+
+
+def measure(fn: Callable[[], None], model, timer: EncoderTimer, memory: PeakMemory, switcher: VariantSwitcher) -> Sample:
+    """Run ``fn`` once and measure it."""
+    device = timer.device
+    gc.collect()
+    calls0 = switcher.calls()
+    timer.reset()
+    _sync(device)
+    base = memory.start()
+    w0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    _sync(device)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    peak = memory.peak()
+    gc.collect()
+    after = memory.current()
+    calls1 = switcher.calls()
+    sb = state_bytes(model)
+    delta = None if peak is None else max(0, peak - base)
+    if device.type == "cuda" and peak is not None:
+        total = peak  # max_memory_allocated already holds the weights
+    else:
+        total = None if delta is None else sb + delta
+    return Sample(
+        wall_s=wall,
+        cpu_s=cpu,
+        encoder_wall_s=timer.wall,
+        encoder_cpu_s=timer.cpu,
+        encoder_calls=timer.calls,
+        filtered_calls=calls1["filtered"] - calls0["filtered"],
+        peak_delta_bytes=delta,
+        peak_bytes=total,
+        state_bytes=sb,
+        retained_bytes=None if peak is None else after - base,
+    )
+
+
+def operation(op: str, model, inp: BenchInput, variant: str, device: torch.device) -> Callable[[], None]:
+    """The callable of ``op`` for ``variant`` (unwrapped runs get the host's 9 columns, wrapped ones all 12)."""
+    cols = 9 if variant == "unwrapped" else 12
+    clouds = inp.rows[None, :, :cols].to(device)
+    if op == "prefill":
+        ids = inp.prompt_ids[None].to(device)
+
+        def run() -> None:
+            model.eval()
+            with torch.no_grad():
+                model(input_ids=ids, attention_mask=torch.ones_like(ids), point_clouds=clouds, use_cache=True,
+                      logits_to_keep=1)
+
+        return run
+    if op in ("train_frozen", "train_full"):
+        ids = torch.cat([inp.prompt_ids, inp.answer_ids])[None].to(device)
+        labels = ids.clone()
+        labels[:, : inp.prompt_ids.numel()] = -100
+        frozen = op == "train_frozen"
+
+        def run() -> None:
+            model.train()
+            model.point_backbone.requires_grad_(not frozen)
+            model.zero_grad(set_to_none=True)
+            out = model(input_ids=ids, attention_mask=torch.ones_like(ids), point_clouds=clouds, labels=labels)
+            out.loss.backward()
+            del out
+            model.zero_grad(set_to_none=True)
+            model.point_backbone.requires_grad_(True)
+            model.eval()
+
+        return run
+    raise ValueError(f"op must be one of {OPS}, got {op!r}")
+
+
+# ---------------------------------------------------------------------------------------------- statistics
+def spread(values: Sequence[float]) -> Dict[str, Any]:
+    """Median, quartiles (linear interpolation), min, max and count of ``values`` (NaN-free)."""
+    v = np.asarray([x for x in values if x is not None], dtype=float)
+    if v.size == 0:
+        return {"median": None, "q1": None, "q3": None, "min": None, "max": None, "n": 0}
+    q1, med, q3 = np.percentile(v, [25, 50, 75])
+    return {"median": float(med), "q1": float(q1), "q3": float(q3), "min": float(v.min()), "max": float(v.max()),
+            "n": int(v.size)}
+
+
+RATIO_FIELDS = ("wall_s", "cpu_s", "encoder_wall_s", "encoder_cpu_s", "peak_bytes", "peak_delta_bytes")
+
+
+def paired_ratios(repeats: Sequence[Dict[str, Dict[str, Any]]], variant: str, key: str) -> List[Optional[float]]:
+    """Per repeat i: ``repeats[i][variant][key] / repeats[i]["unwrapped"][key]`` (None where undefined)."""
+    out = []
+    for r in repeats:
+        a, b = r[variant].get(key), r["unwrapped"].get(key)
+        out.append(None if a is None or not b else float(a) / float(b))
+    return out
+
+
+def summarize_ratios(repeats: Sequence[Dict[str, Dict[str, Any]]], variants: Sequence[str]) -> Dict[str, Dict[str, Any]]:
+    """For each wrapped variant and field of :data:`RATIO_FIELDS`: :func:`spread` of the paired ratios."""
+    return {v: {k: spread(paired_ratios(repeats, v, k)) for k in RATIO_FIELDS} for v in variants if v != "unwrapped"}
+
+
+def prototype_agreement(exact: Sequence[Tuple[torch.Tensor, torch.Tensor]],
+                        other: Sequence[Tuple[torch.Tensor, torch.Tensor]]) -> Dict[str, Any]:
+    """Cosine similarity and max |difference| of prototypes of the same scenes (present groups only)."""
+    cos, dev = [], 0.0
+    for (pe, present), (po, _) in zip(exact, other):
+        for k in torch.nonzero(present).flatten().tolist():
+            cos.append(float(torch.nn.functional.cosine_similarity(pe[k], po[k], dim=0)))
+            dev = max(dev, float((pe[k] - po[k]).abs().max()))
+    return {"cosine_min": min(cos) if cos else None, "cosine_per_group": cos, "max_abs_diff": dev}
+
+
+def cross_group_cosine(exact: Sequence[Tuple[torch.Tensor, torch.Tensor]]) -> Optional[float]:
+    """Largest cosine between the exact prototypes of two *different* groups of one scene.
+
+    The scale against which a prototype cosine means something: with random encoder weights all tokens share a
+    large common direction, so even different groups' prototypes can be close.
+    """
+    best = None
+    for pe, present in exact:
+        idx = torch.nonzero(present).flatten().tolist()
+        for a in range(len(idx)):
+            for b in range(a + 1, len(idx)):
+                c = float(torch.nn.functional.cosine_similarity(pe[idx[a]], pe[idx[b]], dim=0))
+                best = c if best is None else max(best, c)
+    return best
+
+
+# --------------------------------------------------------------------------------------------------- worker
+def run_case(host: str, encoder: str, points: Sequence[int], ops: Sequence[str], repeats: int, warmup: int,
+             budgets: Sequence[int] = DEFAULT_BUDGETS, threads: int = 1, device: str = "cpu", scene_seed: int = DEFAULT_SCENE_SEED,
+             train_variants: Sequence[str] = ("unwrapped", "auto"), log: Callable[[str], None] = print,
+             seed: int = 0) -> Dict[str, Any]:
+    """Benchmark one (host, encoder): build once, then every point count x op, variants interleaved per repeat.
+
+    Returns a dict with ``host``, ``encoder``, ``threads``, ``memory_method``, ``inputs`` and ``rows`` (one per
+    (n_points, op): raw ``repeats`` [{variant: Sample dict}], ``ratios`` summary, ``prototypes`` agreement).
+    """
+    torch.set_num_threads(int(threads))
+    dev = torch.device(device)
+    t0 = time.perf_counter()
+    model, tokenizer = build_host(host, encoder, seed=seed)
+    model.to(dev)
+    log(f"[{host}/{encoder}] built in {time.perf_counter() - t0:.1f} s "
+        f"({sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters)")
+    timer = EncoderTimer(model.point_backbone, dev)
+    memory = PeakMemory(dev)
+    switcher = VariantSwitcher(model, seed=seed)
+    prefill_variants = list(EXACT_VARIANTS) + [approx_variant(b) for b in budgets]
+    rows, inputs = [], []
+    for n in points:
+        inp = make_input(n, tokenizer, scene_seed=scene_seed)
+        inputs.append(inp.describe())
+        for op in ops:
+            variants = list(prefill_variants) if op == "prefill" else [check_variant(v) for v in train_variants]
+            if "unwrapped" not in variants:
+                variants.insert(0, "unwrapped")
+            fns = {v: operation(op, model, inp, v, dev) for v in variants}
+            kept: List[Dict[str, Dict[str, Any]]] = []
+            protos: Dict[str, List] = {v: [] for v in variants}
+            t1 = time.perf_counter()
+            for r in range(warmup + repeats):
+                order = variants if r % 2 == 0 else variants[::-1]
+                rep = {}
+                for v in order:
+                    switcher.set(v)
+                    switcher.capture.items = []
+                    rep[v] = asdict(measure(fns[v], model, timer, memory, switcher))
+                    if r >= warmup:
+                        protos[v].extend(switcher.capture.items)
+                switcher.set("unwrapped")
+                if r >= warmup:
+                    kept.append(rep)
+            row = {
+                "n_points": n,
+                "foreground_fraction": inp.foreground_fraction,
+                "floor": 1.0 + inp.foreground_fraction,
+                "op": op,
+                "variants": variants,
+                "repeats": kept,
+                "ratios": summarize_ratios(kept, variants),
+                "prototypes": {},
+                "seconds": time.perf_counter() - t1,
+            }
+            if protos.get("auto"):
+                row["exact_cross_group_cosine_max"] = cross_group_cosine(protos["auto"])
+                for v in variants:
+                    if v not in ("unwrapped", "auto") and protos.get(v):
+                        row["prototypes"][v] = prototype_agreement(protos["auto"], protos[v])
+            rows.append(row)
+            r_auto = row["ratios"].get("auto", {})
+            log(f"[{host}/{encoder}] N={n} {op}: {row['seconds']:.0f} s; auto wall x{_fmt(r_auto.get('wall_s'))} "
+                f"enc x{_fmt(r_auto.get('encoder_wall_s'))} (floor {row['floor']:.3f}) "
+                f"peak x{_fmt(r_auto.get('peak_bytes'))}")
+    timer.remove()
+    return {"host": host, "encoder": encoder, "threads": int(threads), "memory_method": memory.method,
+            "device": device, "inputs": inputs, "rows": rows, "seconds": time.perf_counter() - t0}
+
+
+def _fmt(s: Optional[Dict[str, Any]]) -> str:
+    if not s or s.get("median") is None:
+        return "n/a"
+    return f"{s['median']:.3f} [{s['q1']:.3f}-{s['q3']:.3f}]"
+
+
+# ---------------------------------------------------------------------------------------------- machine
+def machine_info(threads: int, device: str) -> Dict[str, Any]:
+    """CPU model, cores, library versions, torch threads, device and load average."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import transformers
+
+    info = {
+        "cpu_model": cpu,
+        "logical_cores": os.cpu_count(),
+        "affinity_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "torch": torch.__version__,
+        "transformers": transformers.__version__,
+        "numpy": np.__version__,
+        "torch_threads": int(threads),
+        "device": device,
+        "cuda_device": torch.cuda.get_device_name(0) if device.startswith("cuda") and torch.cuda.is_available() else None,
+        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+    try:
+        info["memory_total_gib"] = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
+    except (ValueError, OSError, AttributeError):
+        pass
+    return info
+
+
+# ---------------------------------------------------------------------------------------------- targets
+def _row(results, host, encoder, n, op):
+    for case in results:
+        if case["host"] == host and case["encoder"] == encoder:
+            for row in case["rows"]:
+                if row["n_points"] == n and row["op"] == op:
+                    return row
+    return None
+
+
+def evaluate_targets(results: Sequence[Dict[str, Any]], key: str = "wall") -> List[Dict[str, Any]]:
+    """The issue's targets over every measured row; ``key`` "wall" or "cpu" picks the timing basis.
+
+    Encoder side exact: median encoder ratio (auto, prefill) <= 1.10 (1 + f). Approximate: encoder ratio
+    (approx, prefill) <= 1.25 and prototype cosine >= 0.99. Prefill at SpatialLM1.1 scale, 50k points: <= 1.10.
+    Training step, frozen encoder: <= 1.15. Peak memory at SpatialLM1.1 scale (peak_bytes, auto): <= 1.10.
+    """
+    t_field = "wall_s" if key == "wall" else "cpu_s"
+    e_field = "encoder_wall_s" if key == "wall" else "encoder_cpu_s"
+    out = []
+    for case in results:
+        for row in case["rows"]:
+            where = {"host": case["host"], "encoder": case["encoder"], "n_points": row["n_points"], "op": row["op"]}
+            auto = row["ratios"].get("auto", {})
+            if row["op"] == "prefill":
+                enc = auto.get(e_field, {})
+                if enc.get("median") is not None:
+                    limit = 1.10 * row["floor"]
+                    out.append({"target": "encoder_exact_within_10pct_of_floor", **where, "basis": key,
+                                "value": enc["median"], "spread": [enc["q1"], enc["q3"]], "floor": row["floor"],
+                                "limit": limit, "met": enc["median"] <= limit})
+                for v in row["variants"]:
+                    if not v.startswith(APPROX_PREFIX):
+                        continue
+                    approx = row["ratios"].get(v, {}).get(e_field, {})
+                    cos = row["prototypes"].get(v, {}).get("cosine_min")
+                    if approx.get("median") is not None:
+                        out.append({"target": "approx_encoder_le_1.25_cos_ge_0.99", **where, "variant": v,
+                                    "basis": key, "value": approx["median"], "spread": [approx["q1"], approx["q3"]],
+                                    "cosine_min": cos, "limit": 1.25,
+                                    "met": approx["median"] <= 1.25 and cos is not None and cos >= 0.99})
+                if case["host"] == "spatiallm1.1" and row["n_points"] == 50_000 and auto.get(t_field, {}).get("median"):
+                    s = auto[t_field]
+                    out.append({"target": "prefill_spatiallm11_50k_le_1.10", **where, "basis": key,
+                                "value": s["median"], "spread": [s["q1"], s["q3"]], "limit": 1.10,
+                                "met": s["median"] <= 1.10})
+            if row["op"] == "train_frozen" and auto.get(t_field, {}).get("median") is not None:
+                s = auto[t_field]
+                out.append({"target": "train_frozen_le_1.15", **where, "basis": key, "value": s["median"],
+                            "spread": [s["q1"], s["q3"]], "limit": 1.15, "met": s["median"] <= 1.15})
+            if case["host"] == "spatiallm1.1" and key == "wall" and auto.get("peak_bytes", {}).get("median"):
+                s = auto["peak_bytes"]
+                out.append({"target": "peak_memory_spatiallm11_le_1.10", **where, "basis": "peak_bytes",
+                            "value": s["median"], "spread": [s["min"], s["max"]], "limit": 1.10,
+                            "met": s["median"] <= 1.10})
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- plot
+def plot(results: Sequence[Dict[str, Any]], path: Path) -> None:
+    """PNG: median paired ratio (IQR bars) against point count; one panel per measured quantity."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("encoder side (prefill)", "prefill", "encoder_wall_s"), ("prefill forward", "prefill", "wall_s"),
+              ("train step, frozen encoder", "train_frozen", "wall_s"), ("train step, trained encoder", "train_full", "wall_s"),
+              ("peak memory (prefill)", "prefill", "peak_bytes"), ("peak memory (train, frozen)", "train_frozen", "peak_bytes")]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
+    approx_styles = [":^", ":v", ":D", ":x"]
+    colors = {}
+    for ax, (title, op, fld) in zip(axes.flat, panels):
+        for case in results:
+            rows = sorted((r for r in case["rows"] if r["op"] == op), key=lambda r: r["n_points"])
+            if not rows:
+                continue
+            label0 = f"{case['host']}/{case['encoder']}"
+            color = colors.setdefault(label0, f"C{len(colors)}")
+            variants = [v for v in rows[0]["variants"] if v != "unwrapped"]
+            for i, v in enumerate(variants):
+                style = {"auto": "-o", "separate": "--s"}.get(v, approx_styles[max(0, i - 2) % len(approx_styles)])
+                xs, ys, lo, hi = [], [], [], []
+                for r in rows:
+                    s = r["ratios"][v][fld]
+                    if s["median"] is None:
+                        continue
+                    xs.append(r["n_points"]), ys.append(s["median"])
+                    lo.append(s["median"] - s["q1"]), hi.append(s["q3"] - s["median"])
+                if xs:
+                    ax.errorbar(xs, ys, yerr=[lo, hi], fmt=style, color=color, capsize=3, ms=4,
+                                label=f"{label0} {v}")
+            if fld == "encoder_wall_s":
+                ax.plot([r["n_points"] for r in rows], [r["floor"] for r in rows], color=color, lw=0.8, alpha=0.5,
+                        ls="-.", label=f"{label0} floor 1+f")
+        ax.axhline(1.0, color="grey", lw=0.6)
+        ax.set_title(title)
+        ax.set_xscale("log")
+        ax.set_xlabel("points")
+        ax.set_ylabel("wrapped / unwrapped (median, IQR)")
+        ax.grid(alpha=0.3)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7)
+    fig.tight_layout(rect=(0, 0.09, 1, 1))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------- driver
+@dataclass
+class Plan:
+    """What one invocation runs (see :func:`parse_args`)."""
+
+    hosts: List[str]
+    encoders: List[str]
+    points: Dict[str, List[int]]
+    ops: Dict[str, List[str]]
+    repeats: Dict[str, int]
+    warmup: Dict[str, int]
+    budgets: Dict[str, List[int]] = field(default_factory=lambda: {h: list(DEFAULT_BUDGETS) for h in HOSTS})
+    threads: int = 1
+    device: str = "cpu"
+    scene_seed: int = DEFAULT_SCENE_SEED
+    train_variants: List[str] = field(default_factory=lambda: ["unwrapped", "auto"])
+
+
+def _ints(text: str) -> List[int]:
+    return [int(float(x)) for x in text.split(",") if x.strip()]
+
+
+def _names(text: str, allowed: Sequence[str], what: str) -> List[str]:
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [x for x in names if x not in allowed]
+    if bad or not names:
+        raise SystemExit(f"--{what}: expected a comma list from {list(allowed)}, got {text!r}")
+    return names
+
+
+def _variants(text: str) -> List[str]:
+    try:
+        return [check_variant(x.strip()) for x in text.split(",") if x.strip()]
+    except ValueError as e:
+        raise SystemExit(f"--train-variants: {e}") from None
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace, Plan]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="a short run: tiny host 10k/50k (3 repeats), SpatialLM1.1 host "
+                   "10k prefill only (1 repeat); minutes, not tens of minutes")
+    p.add_argument("--hosts", default=",".join(HOSTS))
+    p.add_argument("--encoders", default=",".join(ENCODERS))
+    p.add_argument("--points", default=",".join(map(str, DEFAULT_POINTS)), help="point counts of the tiny host")
+    p.add_argument("--big-points", default=None, help="point counts of the SpatialLM1.1 host (default: --points)")
+    p.add_argument("--ops", default=",".join(OPS), help="operations of the tiny host")
+    p.add_argument("--big-ops", default=None, help="operations of the SpatialLM1.1 host (default: --ops)")
+    p.add_argument("--repeats", type=int, default=5, help="measured repeats, tiny host")
+    p.add_argument("--big-repeats", type=int, default=2, help="measured repeats, SpatialLM1.1 host")
+    p.add_argument("--warmup", type=int, default=1, help="discarded warm-up repeats, tiny host")
+    p.add_argument("--big-warmup", type=int, default=0, help="discarded warm-up repeats, SpatialLM1.1 host")
+    p.add_argument("--train-variants", default="unwrapped,auto", help="variants of the training steps")
+    p.add_argument("--budgets", default=",".join(map(str, DEFAULT_BUDGETS)),
+                   help="prototype_point_budget values of the approximate variants (approx@B), tiny host")
+    p.add_argument("--big-budgets", default=None, help="the same for the SpatialLM1.1 host (default: --budgets)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1: robust on a shared CPU)")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--scene-seed", type=int, default=DEFAULT_SCENE_SEED)
+    p.add_argument("--out", default=str(REPO / "docs" / "perf" / "overhead.json"))
+    p.add_argument("--png", default=None, help="plot path (default: --out with .png)")
+    p.add_argument("--note", default="", help="free text stored in the JSON (e.g. 'CPU shared with another job')")
+    p.add_argument("--in-process", action="store_true", help="no worker subprocesses (memory figures less honest)")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--worker-out", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    hosts = _names(args.hosts, HOSTS, "hosts")
+    encoders = _names(args.encoders, ENCODERS, "encoders")
+    points = _ints(args.points)
+    big_points = _ints(args.big_points) if args.big_points else points
+    ops = _names(args.ops, OPS, "ops")
+    big_ops = _names(args.big_ops, OPS, "big-ops") if args.big_ops else ops
+    repeats = {"tiny": args.repeats, "spatiallm1.1": args.big_repeats}
+    warmup = {"tiny": args.warmup, "spatiallm1.1": args.big_warmup}
+    if args.quick:
+        points, big_points, big_ops = [10_000, 50_000], [10_000], ["prefill"]
+        repeats, warmup = {"tiny": 3, "spatiallm1.1": 1}, {"tiny": 1, "spatiallm1.1": 0}
+    if min(repeats.values()) < 1 or min(warmup.values()) < 0:
+        raise SystemExit("--repeats must be >= 1 and --warmup >= 0")
+    plan = Plan(
+        hosts=hosts, encoders=encoders, points={"tiny": points, "spatiallm1.1": big_points},
+        ops={"tiny": ops, "spatiallm1.1": big_ops}, repeats=repeats, warmup=warmup,
+        budgets={"tiny": _ints(args.budgets), "spatiallm1.1": _ints(args.big_budgets or args.budgets)},
+        threads=args.threads, device=args.device, scene_seed=args.scene_seed,
+        train_variants=_variants(args.train_variants),
+    )
+    return args, plan
+
+
+def _case_kwargs(plan: Plan, host: str, encoder: str) -> Dict[str, Any]:
+    return dict(host=host, encoder=encoder, points=plan.points[host], ops=plan.ops[host], repeats=plan.repeats[host],
+                warmup=plan.warmup[host], budgets=plan.budgets[host], threads=plan.threads, device=plan.device,
+                scene_seed=plan.scene_seed, train_variants=plan.train_variants)
+
+
+def run_worker_subprocess(kwargs: Dict[str, Any]) -> Dict[str, Any]:
+    """Run one case in a fresh Python process (fixed malloc thresholds, thread env set); return its result."""
+    with tempfile.TemporaryDirectory(prefix="rgbb_overhead_") as tmp:
+        out = Path(tmp) / "case.json"
+        env = {**os.environ, **WORKER_MALLOC_ENV, "OMP_NUM_THREADS": str(kwargs["threads"]),
+               "MKL_NUM_THREADS": str(kwargs["threads"]), "TOKENIZERS_PARALLELISM": "false"}
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(kwargs), "--worker-out", str(out)]
+        proc = subprocess.run(cmd, env=env)
+        if proc.returncode != 0 or not out.is_file():
+            raise RuntimeError(f"benchmark worker for {kwargs['host']}/{kwargs['encoder']} failed (exit {proc.returncode})")
+        return json.loads(out.read_text())
+
+
+def run_plan(plan: Plan, in_process: bool = False, log: Callable[[str], None] = print) -> Dict[str, Any]:
+    """Run every (host, encoder) case of ``plan``; returns the report dict (without ``command``)."""
+    t0 = time.perf_counter()
+    machine = machine_info(plan.threads, plan.device)
+    results = []
+    for host in plan.hosts:
+        for encoder in plan.encoders:
+            kwargs = _case_kwargs(plan, host, encoder)
+            results.append(run_case(**kwargs, log=log) if in_process else run_worker_subprocess(kwargs))
+    machine["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    report = {
+        "schema": SCHEMA,
+        "machine": machine,
+        "settings": {**asdict(plan), "in_process": bool(in_process),
+                     "worker_env": {} if in_process else WORKER_MALLOC_ENV},
+        "results": results,
+        "targets": {"wall": evaluate_targets(results, "wall"), "cpu": evaluate_targets(results, "cpu")},
+        "elapsed_s": time.perf_counter() - t0,
+    }
+    return report
+
+
+def print_summary(report: Dict[str, Any], log: Callable[[str], None] = print) -> None:
+    """A table of the median paired ratios [IQR] per case, then the targets."""
+    log(f"\nmachine: {report['machine']['cpu_model']}, {report['machine']['logical_cores']} cores, torch "
+        f"{report['machine']['torch']}, {report['machine']['torch_threads']} thread(s), {report['machine']['device']}")
+    log(f"{'host/encoder':<22}{'N':>7}{'f':>6}{'op':>14}{'variant':>10}  {'wall':<22}{'cpu':<22}{'encoder wall':<22}"
+        f"{'peak':<22}")
+    for case in report["results"]:
+        for row in case["rows"]:
+            for v, s in row["ratios"].items():
+                log(f"{case['host'] + '/' + case['encoder']:<22}{row['n_points']:>7}{row['foreground_fraction']:>6.2f}"
+                    f"{row['op']:>14}{v:>10}  {_fmt(s['wall_s']):<22}{_fmt(s['cpu_s']):<22}"
+                    f"{_fmt(s['encoder_wall_s']):<22}{_fmt(s['peak_bytes']):<22}")
+            for v, agree in row["prototypes"].items():
+                log(f"{'':<49}prototypes {v}: cosine min {agree['cosine_min']:.5f}, max |diff| {agree['max_abs_diff']:.2e}"
+                    f" (exact prototypes of different groups: cosine up to {row.get('exact_cross_group_cosine_max') or 0:.4f})")
+    for basis, targets in report["targets"].items():
+        met = sum(t["met"] for t in targets)
+        log(f"\ntargets ({basis} basis): {met}/{len(targets)} met")
+        for t in targets:
+            extra = f" cos {t['cosine_min']:.4f}" if t.get("cosine_min") is not None else ""
+            log(f"  {'MET ' if t['met'] else 'MISS'} {t['target']:<38} {t['host']}/{t['encoder']} N={t['n_points']} "
+                f"{t['op']}: {t['value']:.3f} (limit {t['limit']:.3f}){extra}")
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args, plan = parse_args(argv)
+    if args.worker:
+        kwargs = json.loads(args.worker)
+        result = run_case(**kwargs, log=lambda m: print(m, flush=True))
+        Path(args.worker_out).write_text(json.dumps(result))
+        return 0
+    report = run_plan(plan, in_process=args.in_process, log=lambda m: print(m, flush=True))
+    report["command"] = " ".join([Path(sys.executable).name, *([sys.argv[0]] if argv is None else ["overhead.py"]),
+                                  *(sys.argv[1:] if argv is None else list(argv))])
+    report["note"] = args.note
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=1))
+    png = Path(args.png) if args.png else out.with_suffix(".png")
+    plot(report["results"], png)
+    print_summary(report)
+    print(f"\nwrote {out} and {png} in {report['elapsed_s'] / 60:.1f} min")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,129 @@
+"""Smoke run of benchmarks/overhead.py at the tiniest size: structure of the report and paired ratios."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_bench():
+    name = "rgbb_overhead_bench"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / "overhead.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses need the module registered while it executes
+    spec.loader.exec_module(module)
+    return module
+
+
+bench = _load_bench()
+
+
+def test_paired_ratios_are_per_repeat_not_ratios_of_medians():
+    u = [1.0, 2.0, 10.0]
+    w = [3.0, 2.0, 11.0]
+    repeats = [{"unwrapped": {"wall_s": a}, "auto": {"wall_s": b}} for a, b in zip(u, w)]
+    assert bench.paired_ratios(repeats, "auto", "wall_s") == [3.0, 1.0, 1.1]
+    s = bench.spread(bench.paired_ratios(repeats, "auto", "wall_s"))
+    assert s == pytest.approx({"median": 1.1, "q1": 1.05, "q3": 2.05, "min": 1.0, "max": 3.0, "n": 3})
+    assert np.median(w) / np.median(u) == 1.5  # what an unpaired summary would have reported
+    # a missing measurement gives no ratio instead of a wrong one
+    assert bench.paired_ratios([{"unwrapped": {"peak_bytes": None}, "auto": {"peak_bytes": 5}}], "auto", "peak_bytes") == [None]
+    assert bench.spread([None])["n"] == 0
+
+
+def test_variant_names_and_configs():
+    assert bench.approx_variant(512) == "approx@512"
+    assert bench.variant_config("approx@512").prototype_point_budget == 512
+    assert bench.variant_config("separate").prototype_passes == "separate"
+    assert bench.variant_config("auto").prototype_passes == "auto"
+    for bad in ("approx", "approx@0", "approx@x", "fast"):
+        with pytest.raises(ValueError, match="variant must be one of"):
+            bench.check_variant(bad)
+
+
+def test_make_input_reports_the_foreground_fraction_of_its_rows(tokenizer):
+    inp = bench.make_input(1500, tokenizer)
+    assert inp.rows.shape == (1500, 12)
+    codes = inp.rows[:, 9:].numpy()
+    assert inp.foreground_fraction == pytest.approx(float((codes > 0).any(axis=1).mean()))
+    assert sum(inp.group_counts.values()) == 1500
+    assert inp.group_counts["other"] == int((codes == 0).all(axis=1).sum())
+    assert inp.describe()["floor_1_plus_f"] == pytest.approx(1 + inp.foreground_fraction, abs=1e-4)
+    assert inp.answer_ids.numel() > 10 and inp.prompt_ids.numel() > 10
+    with pytest.raises(ValueError, match="n_points must be >= 64"):
+        bench.make_input(10, tokenizer)
+
+
+def test_quick_plan_and_bad_arguments():
+    _, plan = bench.parse_args(["--quick"])
+    assert plan.points == {"tiny": [10_000, 50_000], "spatiallm1.1": [10_000]}
+    assert plan.ops["spatiallm1.1"] == ["prefill"] and plan.threads == 1
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--hosts", "huge"])
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--train-variants", "approx"])
+
+
+def test_smoke_run_structure_and_paired_ratios(tmp_path):
+    case = bench.run_case("tiny", "sonata", points=[1500], ops=["prefill", "train_frozen"], repeats=2, warmup=0,
+                          budgets=[128], threads=1, log=lambda m: None)
+    json.dumps(case)  # the worker ships it as JSON
+    assert case["host"] == "tiny" and case["encoder"] == "sonata" and case["threads"] == 1
+    assert [r["op"] for r in case["rows"]] == ["prefill", "train_frozen"]
+    prefill, train = case["rows"]
+    assert prefill["variants"] == ["unwrapped", "auto", "separate", "approx@128"]
+    assert train["variants"] == ["unwrapped", "auto"]
+    assert prefill["floor"] == pytest.approx(1 + prefill["foreground_fraction"])
+    for row in case["rows"]:
+        assert len(row["repeats"]) == 2
+        for rep in row["repeats"]:
+            assert set(rep) == set(row["variants"])
+            for variant, sample in rep.items():
+                assert sample["wall_s"] > 0 and sample["cpu_s"] >= 0
+                assert sample["encoder_calls"] == 1  # the outermost backbone call only, filtered passes nested
+                assert 0 < sample["encoder_wall_s"] <= sample["wall_s"]
+                assert sample["state_bytes"] > 0
+                if sample["peak_bytes"] is not None:
+                    assert sample["peak_bytes"] >= sample["state_bytes"]
+            assert rep["unwrapped"]["filtered_calls"] == 0
+            assert rep["auto"]["filtered_calls"] == 1  # batched: one call for the three groups
+        for variant in row["variants"][1:]:
+            for key in bench.RATIO_FIELDS:
+                paired = [r[variant][key] / r["unwrapped"][key] for r in row["repeats"]
+                          if r[variant][key] is not None and r["unwrapped"][key]]
+                summary = row["ratios"][variant][key]
+                if paired:
+                    assert summary["median"] == pytest.approx(float(np.median(paired)))
+                    assert summary["min"] == pytest.approx(min(paired)) and summary["max"] == pytest.approx(max(paired))
+                    assert summary["n"] == len(paired)
+                else:
+                    assert summary["median"] is None
+    groups_present = sum(1 for k in ("furniture", "wall", "opening") if case["inputs"][0]["group_counts"][k] > 0)
+    assert all(r["separate"]["filtered_calls"] == groups_present for r in prefill["repeats"])
+    # the wrapped model computed the same prototypes batched and separately; the approximation is reported
+    assert prefill["prototypes"]["separate"]["max_abs_diff"] < 1e-4
+    assert prefill["prototypes"]["separate"]["cosine_min"] > 0.9999
+    assert len(prefill["prototypes"]["separate"]["cosine_per_group"]) == 2 * groups_present
+    assert -1.0 <= prefill["prototypes"]["approx@128"]["cosine_min"] <= 1.0
+    assert -1.0 <= prefill["exact_cross_group_cosine_max"] < 0.9999  # different groups differ
+
+    targets = bench.evaluate_targets([case], "wall")
+    names = {t["target"] for t in targets}
+    assert {"encoder_exact_within_10pct_of_floor", "approx_encoder_le_1.25_cos_ge_0.99", "train_frozen_le_1.15"} <= names
+    assert all(isinstance(t["met"], bool) for t in targets)
+    enc = next(t for t in targets if t["target"] == "encoder_exact_within_10pct_of_floor")
+    assert enc["value"] == prefill["ratios"]["auto"]["encoder_wall_s"]["median"]
+    assert enc["met"] == (enc["value"] <= 1.10 * prefill["floor"])
+
+    png = tmp_path / "overhead.png"
+    bench.plot([case], png)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
