@@ -22,8 +22,9 @@ downloaded, and prints PASS / FAIL per check:
   6  unwrap() restores the state dict exactly, removes every hook and gives the unwrapped logits again
   7  SpatialLM's own freezing recipes (spatiallm.tuner.framework.adapter.init_adapter, substring match) leave
      every rgbb.* parameter trainable
-  8  prototype_passes="auto" picks "separate" for Sonata without flash attention ("batched" with flash), and the
-     max abs prototype difference batched vs separate is measured
+  8  prototype_passes="auto" picks "separate" for Sonata without flash attention ("batched" with flash); the max
+     abs prototype difference batched vs separate is measured (shuffle_orders on, and off with each serialization
+     order first, also on scenes with a small opening group); FAIL if auto picked batched and batched is not exact
   9  save_adapter / wrap(adapter=...) round trip on the real host
   10 a bfloat16 host (inference.py's torch_dtype): plugin stays float32, all-black logits unchanged (runs last:
      it casts the host)
