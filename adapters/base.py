@@ -119,6 +119,11 @@ class BackboneAdapter:
         encoders whose attention runs on the flash path (patch size independent of the batch); False otherwise
         (upstream without flash sets the patch size from the smallest cloud in the call).
         """
+        order = getattr(backbone, "order", ())
+        if any("hilbert" in str(o) for o in ([order] if isinstance(order, str) else order)):
+            # upstream picks the serialization depth per call from the largest grid coordinate; a Hilbert curve
+            # (unlike z-order) changes with that depth, so a subset batched with larger ones is ordered differently
+            return False
         flag = getattr(backbone, "patch_size_from_smallest_cloud", None)
         if flag is not None:
             return not bool(flag)
