@@ -246,6 +246,36 @@ def trainable_parameters(model) -> int:
 
 
 # ============================================================================================== training
+def _progress_callback_class():
+    from transformers import TrainerCallback
+
+    class _ProgressFile(TrainerCallback):
+        """Append ``step / max_steps, loss, elapsed s`` to a text file at every log (to watch a long run)."""
+
+        def __init__(self, path: Path) -> None:
+            self.path = Path(path)
+            self.t0 = time.perf_counter()
+
+        def on_train_begin(self, args, state, control, **kwargs):
+            self.t0 = time.perf_counter()
+            self.path.write_text("", encoding="utf-8")
+            return control
+
+        def on_log(self, args, state, control, logs=None, **kwargs):
+            if logs and "loss" in logs:
+                with open(self.path, "a", encoding="utf-8") as fh:
+                    fh.write(f"step {state.global_step}/{state.max_steps} loss {float(logs['loss']):.4f} "
+                             f"{time.perf_counter() - self.t0:.0f} s\n")
+            return control
+
+    return _ProgressFile
+
+
+def ProgressFile(path: Path):
+    """A ``TrainerCallback`` writing the training progress to ``path`` (built lazily: transformers is imported late)."""
+    return _progress_callback_class()(path)
+
+
 def train_model(model, dataset, collator, cfg: BenchConfig, seed: int, work_dir: Path) -> Dict[str, Any]:
     """Train with the stock ``transformers.Trainer`` (AdamW, cosine schedule, the shared budget).
 
@@ -256,14 +286,14 @@ def train_model(model, dataset, collator, cfg: BenchConfig, seed: int, work_dir:
 
     import spatiallm_rgbb
 
-    callbacks = []
+    callbacks = [ProgressFile(work_dir / "progress.txt")]
     if spatiallm_rgbb.is_wrapped(model):
         try:
             from ..train.callback import RGBBLoggingCallback
 
             callbacks.append(RGBBLoggingCallback())
         except Exception:  # the training helpers are optional here
-            callbacks = []
+            pass
     args = TrainingArguments(
         output_dir=str(work_dir / "trainer"),
         per_device_train_batch_size=cfg.batch_size,
