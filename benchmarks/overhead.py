@@ -11,15 +11,16 @@ Measured per run:
   on a shared machine when torch runs one thread);
 - ``encoder_wall_s`` / ``encoder_cpu_s``: the outermost point-backbone call (input hook, encoder, the class-filtered
   passes and the shift) timed by hooks around the backbone;
-- ``peak_delta_bytes``: peak memory above the pre-run level (CPU: resident set high-water mark reset through
-  ``/proc/self/clear_refs`` before each run, glibc's dynamic mmap threshold disabled in the worker so freed blocks
-  go back to the OS; CUDA: ``torch.cuda.max_memory_allocated``), and ``peak_bytes`` = model state (weights and
-  buffers) + that delta, i.e. what ``max_memory_allocated`` reports on a GPU.
+- ``peak_delta_bytes``: peak memory above the pre-run level (CPU: the resident-set high-water mark, reset through
+  ``/proc/self/clear_refs`` right before each run, after ``gc.collect`` and glibc ``malloc_trim(0)`` so memory freed
+  by earlier runs is not resident any more; CUDA: ``torch.cuda.max_memory_allocated``), and ``peak_bytes`` = model
+  state (weights and buffers) + that delta on CPU, i.e. what ``max_memory_allocated`` reports on a GPU.
 
 Operations: ``prefill`` (no-grad full host forward with the point cloud, as the first step of ``generate``),
 ``train_frozen`` / ``train_full`` (one forward + backward with labels; point encoder frozen / trained, the LLM and
 projector trained in both). Variants: ``unwrapped``; ``auto`` (the exact default); ``separate`` (one encoder call
-per group); ``approx`` (``prototype_point_budget``), whose prototypes are compared to the exact ones by cosine.
+per group); ``nograd`` (``prototype_grad="never"``); ``approx@B`` (``prototype_point_budget=B``), whose
+prototypes are compared to the exact ones by cosine. Each (host, encoder) runs in a fresh worker process.
 
 Run ``python benchmarks/overhead.py --help``; see benchmarks/README.md.
 """
@@ -37,7 +38,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -48,16 +49,23 @@ SCHEMA = "spatiallm_rgbb.benchmarks.overhead/1"
 HOSTS = ("tiny", "spatiallm1.1")
 ENCODERS = ("sonata", "utonia")
 OPS = ("prefill", "train_frozen", "train_full")
-EXACT_VARIANTS = ("unwrapped", "auto", "separate")
+EXACT_VARIANTS = ("unwrapped", "auto", "separate", "nograd")
 APPROX_PREFIX = "approx@"  # "approx@4096": prototype_point_budget=4096
 DEFAULT_POINTS = (10_000, 50_000, 100_000)
 DEFAULT_SCENE_SEED = 6  # synth scene with foreground fraction ~0.63-0.67 (2 rooms, 33 m^2)
-DEFAULT_BUDGETS = (2048, 8192)
 NUM_BINS = 1280
 REPO = Path(__file__).resolve().parents[1]
-# glibc: fixed mmap threshold (no dynamic raise) so freed tensors leave the resident set and the high-water mark
-# of each run is its own peak; applied to worker processes only (it must be set before the process starts).
-WORKER_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_TRIM_THRESHOLD_": "131072"}
+DEFAULT_PLANS = {
+    "tiny": "prefill=10000,50000,100000;train_frozen=10000,100000;train_full=10000,100000",
+    "spatiallm1.1": "prefill=10000,50000,100000;train_frozen=50000;train_full=10000",
+    "spatiallm1.1/utonia": "prefill=50000",
+}
+QUICK_PLANS = {
+    "tiny": "prefill=10000,50000;train_frozen=10000;train_full=10000",
+    "spatiallm1.1": "prefill=10000",
+    "spatiallm1.1/utonia": "",
+}
+DEFAULT_BUDGETS = {"tiny": (1024, 4096, 16384), "spatiallm1.1": (8192,)}
 
 
 # ----------------------------------------------------------------------------------------------------- inputs
@@ -182,7 +190,7 @@ def approx_variant(budget: int) -> str:
 
 
 def check_variant(variant: str) -> str:
-    """``variant`` if it is "unwrapped", "auto", "separate" or "approx@<budget>"; else ValueError."""
+    """``variant`` if it is "unwrapped", "auto", "separate", "nograd" or "approx@<budget>"; else ValueError."""
     if variant in EXACT_VARIANTS:
         return variant
     if variant.startswith(APPROX_PREFIX) and variant[len(APPROX_PREFIX):].isdigit() and int(variant[len(APPROX_PREFIX):]) >= 1:
@@ -191,7 +199,9 @@ def check_variant(variant: str) -> str:
 
 
 def variant_config(variant: str):
-    """The ``RGBBConfig`` of a wrapped variant ("auto", "separate", "approx@<budget>")."""
+    """The ``RGBBConfig`` of a wrapped variant: "auto" (the default), "separate" (one encoder call per group),
+    "nograd" (``prototype_grad="never"``: filtered passes without autograd even when the encoder trains),
+    "approx@<budget>" (``prototype_point_budget=budget``)."""
     from spatiallm_rgbb import RGBBConfig
 
     check_variant(variant)
@@ -199,6 +209,8 @@ def variant_config(variant: str):
         return RGBBConfig()
     if variant == "separate":
         return RGBBConfig(prototype_passes="separate")
+    if variant == "nograd":
+        return RGBBConfig(prototype_grad="never")
     if variant.startswith(APPROX_PREFIX):
         return RGBBConfig(prototype_point_budget=int(variant[len(APPROX_PREFIX):]))
     raise ValueError(f"{variant!r} is not a wrapped variant")
@@ -311,11 +323,32 @@ def _proc_status_kb(key: str) -> Optional[int]:
     return int(m.group(1)) if m else None
 
 
+_LIBC: Any = None
+
+
+def malloc_trim() -> bool:
+    """Hand the C heap's free memory back to the OS (glibc ``malloc_trim(0)``); False where unavailable."""
+    global _LIBC
+    if _LIBC is None:
+        try:
+            import ctypes
+
+            _LIBC = ctypes.CDLL("libc.so.6")
+            _LIBC.malloc_trim  # noqa: B018 (raises AttributeError on non-glibc)
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC is False:
+        return False
+    _LIBC.malloc_trim(0)
+    return True
+
+
 class PeakMemory:
     """Peak memory of one run above its starting level.
 
-    CUDA: ``max_memory_allocated`` after ``reset_peak_memory_stats``. CPU (Linux): the resident-set high-water
-    mark, reset by writing 5 to ``/proc/self/clear_refs``; where that is refused, a 1 ms sampling thread.
+    CUDA: ``max_memory_allocated`` after ``reset_peak_memory_stats``. CPU (Linux): after ``gc.collect`` and glibc
+    ``malloc_trim(0)`` (so memory freed by earlier runs is not counted as resident), the resident-set high-water
+    mark reset by writing 5 to ``/proc/self/clear_refs``; where that is refused, a 1 ms sampling thread.
     """
 
     def __init__(self, device: torch.device) -> None:
@@ -344,7 +377,9 @@ class PeakMemory:
     def start(self) -> int:
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
-        elif self.method == "rss_hwm_clear_refs":
+            return self.current()
+        malloc_trim()
+        if self.method == "rss_hwm_clear_refs":
             Path("/proc/self/clear_refs").write_text("5")
         elif self.method == "rss_sampling_1ms":
             self._stop.clear()
@@ -412,6 +447,8 @@ def measure(fn: Callable[[], None], model, timer: EncoderTimer, memory: PeakMemo
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     peak = memory.peak()
     gc.collect()
+    if device.type != "cuda":
+        malloc_trim()
     after = memory.current()
     calls1 = switcher.calls()
     sb = state_bytes(model)
@@ -525,17 +562,77 @@ def cross_group_cosine(exact: Sequence[Tuple[torch.Tensor, torch.Tensor]]) -> Op
 
 
 # --------------------------------------------------------------------------------------------------- worker
-def run_case(host: str, encoder: str, points: Sequence[int], ops: Sequence[str], repeats: int, warmup: int,
-             budgets: Sequence[int] = DEFAULT_BUDGETS, threads: int = 1, device: str = "cpu", scene_seed: int = DEFAULT_SCENE_SEED,
-             train_variants: Sequence[str] = ("unwrapped", "auto"), log: Callable[[str], None] = print,
-             seed: int = 0) -> Dict[str, Any]:
-    """Benchmark one (host, encoder): build once, then every point count x op, variants interleaved per repeat.
+def parse_plan(spec: str) -> Dict[str, List[int]]:
+    """``"prefill=10000,50000;train_frozen=50000"`` -> ``{"prefill": [10000, 50000], "train_frozen": [50000]}``.
 
-    Returns a dict with ``host``, ``encoder``, ``threads``, ``memory_method``, ``inputs`` and ``rows`` (one per
-    (n_points, op): raw ``repeats`` [{variant: Sample dict}], ``ratios`` summary, ``prototypes`` agreement).
+    An empty spec is an empty plan (the case is skipped). Raises ValueError on unknown ops or point counts < 64.
+    """
+    plan: Dict[str, List[int]] = {}
+    for part in [x.strip() for x in spec.split(";") if x.strip()]:
+        op, sep, pts = part.partition("=")
+        op = op.strip()
+        if not sep or op not in OPS:
+            raise ValueError(f"plan entry {part!r}: expected '<op>=<N>,<N>...' with op in {list(OPS)}")
+        counts = [int(float(x)) for x in pts.split(",") if x.strip()]
+        if not counts or min(counts) < 64:
+            raise ValueError(f"plan entry {part!r}: expected point counts >= 64")
+        plan[op] = counts
+    return plan
+
+
+def default_variants(host: str, budgets: Sequence[int], separate: bool = True, nograd: bool = True) -> Dict[str, List[str]]:
+    """Variants per op: prefill unwrapped/auto(/separate)/approx@B; training unwrapped/auto (+nograd when trained)."""
+    prefill = ["unwrapped", "auto"] + (["separate"] if separate else []) + [approx_variant(b) for b in budgets]
+    return {"prefill": prefill, "train_frozen": ["unwrapped", "auto"],
+            "train_full": ["unwrapped", "auto"] + (["nograd"] if nograd else [])}
+
+
+def _run_sequence(model, inp: BenchInput, op: str, variants: Sequence[str], repeats: int, warmup: int,
+                  timer: EncoderTimer, memory: PeakMemory, switcher: VariantSwitcher, dev: torch.device):
+    """Interleaved runs of ``variants`` (ABBA order over repeats); returns (kept repeats, prototypes per variant)."""
+    fns = {v: operation(op, model, inp, v, dev) for v in variants}
+    kept: List[Dict[str, Dict[str, Any]]] = []
+    protos: Dict[str, List] = {v: [] for v in variants}
+    for r in range(warmup + repeats):
+        order = list(variants) if r % 2 == 0 else list(variants)[::-1]
+        rep = {}
+        for v in order:
+            switcher.set(v)
+            switcher.capture.items = []
+            rep[v] = asdict(measure(fns[v], model, timer, memory, switcher))
+            if r >= warmup:
+                protos[v].extend(switcher.capture.items)
+        switcher.set("unwrapped")
+        if r >= warmup:
+            kept.append(rep)
+    return kept, protos
+
+
+def run_case(host: str, encoder: str, plan: Dict[str, List[int]], repeats: int, warmup: int = 0,
+             variants: Optional[Dict[str, List[str]]] = None, budgets: Sequence[int] = (4096,),
+             case_warmup: bool = True, threads: int = 1, device: str = "cpu", scene_seed: int = DEFAULT_SCENE_SEED,
+             log: Callable[[str], None] = print, seed: int = 0) -> Dict[str, Any]:
+    """Benchmark one (host, encoder): build the host once, then every (point count, op) of ``plan``.
+
+    Args:
+        plan: op -> point counts (see :func:`parse_plan`).
+        repeats / warmup: measured / discarded repeats per (point count, op); within a repeat every variant runs
+            once, the order reversed on odd repeats.
+        variants: op -> variant names (default :func:`default_variants` with ``budgets``); "unwrapped" is added.
+        case_warmup: first run every prefill variant once on the smallest input (discarded).
+    Returns:
+        dict with ``host``, ``encoder``, ``threads``, ``memory_method``, ``inputs`` and ``rows``: one per (N, op)
+        with the raw ``repeats`` [{variant: Sample dict}], ``ratios`` (paired-ratio summaries per variant and
+        field), ``prototypes`` (agreement of each non-default variant with ``auto``), ``floor`` = 1 + f.
     """
     torch.set_num_threads(int(threads))
     dev = torch.device(device)
+    variants = {op: list(v) for op, v in (variants or default_variants(host, budgets)).items()}
+    for op, names in variants.items():
+        for name in names:
+            check_variant(name)
+        if "unwrapped" not in names:
+            names.insert(0, "unwrapped")
     t0 = time.perf_counter()
     model, tokenizer = build_host(host, encoder, seed=seed)
     model.to(dev)
@@ -544,55 +641,44 @@ def run_case(host: str, encoder: str, points: Sequence[int], ops: Sequence[str],
     timer = EncoderTimer(model.point_backbone, dev)
     memory = PeakMemory(dev)
     switcher = VariantSwitcher(model, seed=seed)
-    prefill_variants = list(EXACT_VARIANTS) + [approx_variant(b) for b in budgets]
-    rows, inputs = [], []
+    points = sorted({n for op in plan for n in plan[op]})
+    inputs = {n: make_input(n, tokenizer, scene_seed=scene_seed) for n in points}
+    if case_warmup and points:
+        t1 = time.perf_counter()
+        _run_sequence(model, inputs[points[0]], "prefill", variants["prefill"], 0, 1, timer, memory, switcher, dev)
+        log(f"[{host}/{encoder}] case warm-up (prefill, N={points[0]}, every variant once): "
+            f"{time.perf_counter() - t1:.0f} s")
+    rows = []
     for n in points:
-        inp = make_input(n, tokenizer, scene_seed=scene_seed)
-        inputs.append(inp.describe())
-        for op in ops:
-            variants = list(prefill_variants) if op == "prefill" else [check_variant(v) for v in train_variants]
-            if "unwrapped" not in variants:
-                variants.insert(0, "unwrapped")
-            fns = {v: operation(op, model, inp, v, dev) for v in variants}
-            kept: List[Dict[str, Dict[str, Any]]] = []
-            protos: Dict[str, List] = {v: [] for v in variants}
+        inp = inputs[n]
+        for op in [o for o in OPS if n in plan.get(o, ())]:
             t1 = time.perf_counter()
-            for r in range(warmup + repeats):
-                order = variants if r % 2 == 0 else variants[::-1]
-                rep = {}
-                for v in order:
-                    switcher.set(v)
-                    switcher.capture.items = []
-                    rep[v] = asdict(measure(fns[v], model, timer, memory, switcher))
-                    if r >= warmup:
-                        protos[v].extend(switcher.capture.items)
-                switcher.set("unwrapped")
-                if r >= warmup:
-                    kept.append(rep)
+            kept, protos = _run_sequence(model, inp, op, variants[op], repeats, warmup, timer, memory, switcher, dev)
             row = {
                 "n_points": n,
                 "foreground_fraction": inp.foreground_fraction,
                 "floor": 1.0 + inp.foreground_fraction,
                 "op": op,
-                "variants": variants,
+                "variants": variants[op],
                 "repeats": kept,
-                "ratios": summarize_ratios(kept, variants),
+                "ratios": summarize_ratios(kept, variants[op]),
                 "prototypes": {},
                 "seconds": time.perf_counter() - t1,
             }
             if protos.get("auto"):
                 row["exact_cross_group_cosine_max"] = cross_group_cosine(protos["auto"])
-                for v in variants:
+                for v in variants[op]:
                     if v not in ("unwrapped", "auto") and protos.get(v):
                         row["prototypes"][v] = prototype_agreement(protos["auto"], protos[v])
             rows.append(row)
             r_auto = row["ratios"].get("auto", {})
-            log(f"[{host}/{encoder}] N={n} {op}: {row['seconds']:.0f} s; auto wall x{_fmt(r_auto.get('wall_s'))} "
-                f"enc x{_fmt(r_auto.get('encoder_wall_s'))} (floor {row['floor']:.3f}) "
-                f"peak x{_fmt(r_auto.get('peak_bytes'))}")
+            log(f"[{host}/{encoder}] N={n} {op}: {row['seconds']:.0f} s; auto: wall x{_fmt(r_auto.get('wall_s'))} "
+                f"cpu x{_fmt(r_auto.get('cpu_s'))} encoder(cpu) x{_fmt(r_auto.get('encoder_cpu_s'))} "
+                f"(floor {row['floor']:.3f}) peak x{_fmt(r_auto.get('peak_bytes'))}")
     timer.remove()
     return {"host": host, "encoder": encoder, "threads": int(threads), "memory_method": memory.method,
-            "device": device, "inputs": inputs, "rows": rows, "seconds": time.perf_counter() - t0}
+            "device": device, "plan": plan, "variants": variants, "inputs": [inputs[n].describe() for n in points],
+            "rows": rows, "seconds": time.perf_counter() - t0}
 
 
 def _fmt(s: Optional[Dict[str, Any]]) -> str:
@@ -636,130 +722,137 @@ def machine_info(threads: int, device: str) -> Dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------- targets
-def _row(results, host, encoder, n, op):
-    for case in results:
-        if case["host"] == host and case["encoder"] == encoder:
-            for row in case["rows"]:
-                if row["n_points"] == n and row["op"] == op:
-                    return row
-    return None
-
-
-def evaluate_targets(results: Sequence[Dict[str, Any]], key: str = "wall") -> List[Dict[str, Any]]:
+def evaluate_targets(results: Sequence[Dict[str, Any]], key: str = "cpu") -> List[Dict[str, Any]]:
     """The issue's targets over every measured row; ``key`` "wall" or "cpu" picks the timing basis.
 
     Encoder side exact: median encoder ratio (auto, prefill) <= 1.10 (1 + f). Approximate: encoder ratio
-    (approx, prefill) <= 1.25 and prototype cosine >= 0.99. Prefill at SpatialLM1.1 scale, 50k points: <= 1.10.
+    (approx@B, prefill) <= 1.25 and prototype cosine >= 0.99. Prefill at SpatialLM1.1 scale, 50k points: <= 1.10.
     Training step, frozen encoder: <= 1.15. Peak memory at SpatialLM1.1 scale (peak_bytes, auto): <= 1.10.
     """
     t_field = "wall_s" if key == "wall" else "cpu_s"
     e_field = "encoder_wall_s" if key == "wall" else "encoder_cpu_s"
     out = []
+
+    def add(name, where, s, limit, met=None, **extra):
+        out.append({"target": name, **where, "basis": key, "value": s["median"], "iqr": [s["q1"], s["q3"]],
+                    "range": [s["min"], s["max"]], "n": s["n"], "limit": limit,
+                    "met": bool(s["median"] <= limit) if met is None else bool(met), **extra})
+
     for case in results:
+        big = case["host"] == "spatiallm1.1"
         for row in case["rows"]:
             where = {"host": case["host"], "encoder": case["encoder"], "n_points": row["n_points"], "op": row["op"]}
             auto = row["ratios"].get("auto", {})
             if row["op"] == "prefill":
-                enc = auto.get(e_field, {})
-                if enc.get("median") is not None:
-                    limit = 1.10 * row["floor"]
-                    out.append({"target": "encoder_exact_within_10pct_of_floor", **where, "basis": key,
-                                "value": enc["median"], "spread": [enc["q1"], enc["q3"]], "floor": row["floor"],
-                                "limit": limit, "met": enc["median"] <= limit})
+                if auto.get(e_field, {}).get("median") is not None:
+                    add("encoder_exact_within_10pct_of_floor", where, auto[e_field], 1.10 * row["floor"],
+                        floor=row["floor"], ratio_to_floor=auto[e_field]["median"] / row["floor"])
                 for v in row["variants"]:
-                    if not v.startswith(APPROX_PREFIX):
-                        continue
-                    approx = row["ratios"].get(v, {}).get(e_field, {})
-                    cos = row["prototypes"].get(v, {}).get("cosine_min")
-                    if approx.get("median") is not None:
-                        out.append({"target": "approx_encoder_le_1.25_cos_ge_0.99", **where, "variant": v,
-                                    "basis": key, "value": approx["median"], "spread": [approx["q1"], approx["q3"]],
-                                    "cosine_min": cos, "limit": 1.25,
-                                    "met": approx["median"] <= 1.25 and cos is not None and cos >= 0.99})
-                if case["host"] == "spatiallm1.1" and row["n_points"] == 50_000 and auto.get(t_field, {}).get("median"):
-                    s = auto[t_field]
-                    out.append({"target": "prefill_spatiallm11_50k_le_1.10", **where, "basis": key,
-                                "value": s["median"], "spread": [s["q1"], s["q3"]], "limit": 1.10,
-                                "met": s["median"] <= 1.10})
+                    s = row["ratios"].get(v, {}).get(e_field, {})
+                    if v.startswith(APPROX_PREFIX) and s.get("median") is not None:
+                        cos = row["prototypes"].get(v, {}).get("cosine_min")
+                        add("approx_encoder_le_1.25_cos_ge_0.99", {**where, "variant": v}, s, 1.25,
+                            met=s["median"] <= 1.25 and cos is not None and cos >= 0.99, cosine_min=cos)
+                if big and row["n_points"] == 50_000 and auto.get(t_field, {}).get("median") is not None:
+                    add("prefill_spatiallm11_50k_le_1.10", where, auto[t_field], 1.10)
             if row["op"] == "train_frozen" and auto.get(t_field, {}).get("median") is not None:
-                s = auto[t_field]
-                out.append({"target": "train_frozen_le_1.15", **where, "basis": key, "value": s["median"],
-                            "spread": [s["q1"], s["q3"]], "limit": 1.15, "met": s["median"] <= 1.15})
-            if case["host"] == "spatiallm1.1" and key == "wall" and auto.get("peak_bytes", {}).get("median"):
+                add("train_frozen_le_1.15", where, auto[t_field], 1.15)
+            if big and key == "cpu" and auto.get("peak_bytes", {}).get("median") is not None:
                 s = auto["peak_bytes"]
                 out.append({"target": "peak_memory_spatiallm11_le_1.10", **where, "basis": "peak_bytes",
-                            "value": s["median"], "spread": [s["min"], s["max"]], "limit": 1.10,
-                            "met": s["median"] <= 1.10})
+                            "value": s["median"], "iqr": [s["q1"], s["q3"]], "range": [s["min"], s["max"]],
+                            "n": s["n"], "limit": 1.10, "met": bool(s["median"] <= 1.10)})
     return out
 
 
 # ---------------------------------------------------------------------------------------------------- plot
-def plot(results: Sequence[Dict[str, Any]], path: Path) -> None:
-    """PNG: median paired ratio (IQR bars) against point count; one panel per measured quantity."""
+def plot(results: Sequence[Dict[str, Any]], path: Path, basis: str = "cpu") -> None:
+    """PNG: median paired ratio (IQR bars) against point count, one panel per measured quantity."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [("encoder side (prefill)", "prefill", "encoder_wall_s"), ("prefill forward", "prefill", "wall_s"),
-              ("train step, frozen encoder", "train_frozen", "wall_s"), ("train step, trained encoder", "train_full", "wall_s"),
-              ("peak memory (prefill)", "prefill", "peak_bytes"), ("peak memory (train, frozen)", "train_frozen", "peak_bytes")]
-    fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
-    approx_styles = [":^", ":v", ":D", ":x"]
-    colors = {}
-    for ax, (title, op, fld) in zip(axes.flat, panels):
+    t, e = ("cpu_s", "encoder_cpu_s") if basis == "cpu" else ("wall_s", "encoder_wall_s")
+    panels = [(f"encoder side ({basis} time; prefill)", ("prefill",), e), (f"prefill forward ({basis} time)", ("prefill",), t),
+              (f"train step, frozen encoder ({basis} time)", ("train_frozen",), t),
+              (f"train step, trained encoder ({basis} time)", ("train_full",), t),
+              ("peak memory (weights + peak activations)", OPS, "peak_bytes"), ("approximate prototypes", ("prefill",), None)]
+    fig, axes = plt.subplots(2, 3, figsize=(16, 9))
+    colors: Dict[str, str] = {}
+    op_marker = {"prefill": "o", "train_frozen": "s", "train_full": "D"}
+    for ax, (title, ops, fld) in zip(axes.flat, panels):
         for case in results:
-            rows = sorted((r for r in case["rows"] if r["op"] == op), key=lambda r: r["n_points"])
-            if not rows:
-                continue
-            label0 = f"{case['host']}/{case['encoder']}"
-            color = colors.setdefault(label0, f"C{len(colors)}")
-            variants = [v for v in rows[0]["variants"] if v != "unwrapped"]
-            for i, v in enumerate(variants):
-                style = {"auto": "-o", "separate": "--s"}.get(v, approx_styles[max(0, i - 2) % len(approx_styles)])
-                xs, ys, lo, hi = [], [], [], []
-                for r in rows:
-                    s = r["ratios"][v][fld]
-                    if s["median"] is None:
+            name = f"{case['host']}/{case['encoder']}"
+            color = colors.setdefault(name, f"C{len(colors)}")
+            for op in ops:
+                rows = sorted((r for r in case["rows"] if r["op"] == op), key=lambda r: r["n_points"])
+                if not rows:
+                    continue
+                variants = [v for v in rows[0]["variants"] if v != "unwrapped"]
+                if fld == "peak_bytes":
+                    variants = ["auto"]
+                for i, v in enumerate(variants):
+                    xs, ys, lo, hi = [], [], [], []
+                    for r in rows:
+                        if fld is None:
+                            agree = r["prototypes"].get(v)
+                            if agree is None or not v.startswith(APPROX_PREFIX):
+                                continue
+                            xs.append(r["n_points"]), ys.append(agree["cosine_min"]), lo.append(0), hi.append(0)
+                            continue
+                        s = r["ratios"].get(v, {}).get(fld, {})
+                        if s.get("median") is None:
+                            continue
+                        xs.append(r["n_points"]), ys.append(s["median"])
+                        lo.append(s["median"] - s["q1"]), hi.append(s["q3"] - s["median"])
+                    if not xs:
                         continue
-                    xs.append(r["n_points"]), ys.append(s["median"])
-                    lo.append(s["median"] - s["q1"]), hi.append(s["q3"] - s["median"])
-                if xs:
-                    ax.errorbar(xs, ys, yerr=[lo, hi], fmt=style, color=color, capsize=3, ms=4,
-                                label=f"{label0} {v}")
-            if fld == "encoder_wall_s":
-                ax.plot([r["n_points"] for r in rows], [r["floor"] for r in rows], color=color, lw=0.8, alpha=0.5,
-                        ls="-.", label=f"{label0} floor 1+f")
-        ax.axhline(1.0, color="grey", lw=0.6)
-        ax.set_title(title)
+                    ls = {"auto": "-", "separate": "--", "nograd": "-."}.get(v, ":")
+                    marker = op_marker[op] if fld == "peak_bytes" else {"auto": "o", "separate": "s", "nograd": "P"}.get(v, "^v<>"[i % 4])
+                    label = f"{name} {op if fld == 'peak_bytes' else v}"
+                    ax.errorbar(xs, ys, yerr=[lo, hi], ls=ls, marker=marker, color=color, capsize=3, ms=4, label=label)
+                if fld == e:
+                    ax.plot([r["n_points"] for r in rows], [r["floor"] for r in rows], color=color, lw=2, alpha=0.3,
+                            label=f"{name} floor 1+f")
+        if fld is None:
+            ax.axhline(0.99, color="red", lw=0.8, ls="--", label="cosine 0.99")
+            ax.set_ylabel("min prototype cosine to exact")
+        else:
+            ax.axhline(1.0, color="grey", lw=0.6)
+            ax.set_ylabel("wrapped / unwrapped (median, IQR)")
+        ax.set_title(title, fontsize=10)
         ax.set_xscale("log")
         ax.set_xlabel("points")
-        ax.set_ylabel("wrapped / unwrapped (median, IQR)")
         ax.grid(alpha=0.3)
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7)
-    fig.tight_layout(rect=(0, 0.09, 1, 1))
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
+    fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
 # ----------------------------------------------------------------------------------------------- driver
 @dataclass
 class Plan:
-    """What one invocation runs (see :func:`parse_args`)."""
+    """What one invocation runs: per case (host, encoder) an op -> point counts plan and the run settings."""
 
-    hosts: List[str]
-    encoders: List[str]
-    points: Dict[str, List[int]]
-    ops: Dict[str, List[str]]
+    cases: List[Tuple[str, str]]
+    plans: Dict[str, Dict[str, List[int]]]
     repeats: Dict[str, int]
     warmup: Dict[str, int]
-    budgets: Dict[str, List[int]] = field(default_factory=lambda: {h: list(DEFAULT_BUDGETS) for h in HOSTS})
+    budgets: Dict[str, List[int]]
+    separate: Dict[str, bool]
+    nograd: Dict[str, bool]
     threads: int = 1
     device: str = "cpu"
     scene_seed: int = DEFAULT_SCENE_SEED
-    train_variants: List[str] = field(default_factory=lambda: ["unwrapped", "auto"])
+    case_warmup: bool = True
+
+    def case_plan(self, host: str, encoder: str) -> Dict[str, List[int]]:
+        """The most specific plan: ``host/encoder``, else ``host``."""
+        return self.plans.get(f"{host}/{encoder}", self.plans.get(host, {}))
 
 
 def _ints(text: str) -> List[int]:
@@ -774,76 +867,90 @@ def _names(text: str, allowed: Sequence[str], what: str) -> List[str]:
     return names
 
 
-def _variants(text: str) -> List[str]:
-    try:
-        return [check_variant(x.strip()) for x in text.split(",") if x.strip()]
-    except ValueError as e:
-        raise SystemExit(f"--train-variants: {e}") from None
+PLAN_HELP = (
+    "KEY:SPEC with KEY a host ('tiny', 'spatiallm1.1') or host/encoder and SPEC 'op=N,N;op=N' (ops: "
+    + ", ".join(OPS) + "); an empty SPEC skips the case; repeatable; default: "
+    + "  ".join(f"{k}:{v}" for k, v in DEFAULT_PLANS.items())
+)
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace, Plan]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="a short run: tiny host 10k/50k (3 repeats), SpatialLM1.1 host "
-                   "10k prefill only (1 repeat); minutes, not tens of minutes")
+    p.add_argument("--quick", action="store_true", help="minutes instead of tens of minutes: "
+                   + "  ".join(f"{k}:{v or '(skip)'}" for k, v in QUICK_PLANS.items()) + "; 2 / 1 repeats")
     p.add_argument("--hosts", default=",".join(HOSTS))
     p.add_argument("--encoders", default=",".join(ENCODERS))
-    p.add_argument("--points", default=",".join(map(str, DEFAULT_POINTS)), help="point counts of the tiny host")
-    p.add_argument("--big-points", default=None, help="point counts of the SpatialLM1.1 host (default: --points)")
-    p.add_argument("--ops", default=",".join(OPS), help="operations of the tiny host")
-    p.add_argument("--big-ops", default=None, help="operations of the SpatialLM1.1 host (default: --ops)")
-    p.add_argument("--repeats", type=int, default=5, help="measured repeats, tiny host")
-    p.add_argument("--big-repeats", type=int, default=2, help="measured repeats, SpatialLM1.1 host")
-    p.add_argument("--warmup", type=int, default=1, help="discarded warm-up repeats, tiny host")
-    p.add_argument("--big-warmup", type=int, default=0, help="discarded warm-up repeats, SpatialLM1.1 host")
-    p.add_argument("--train-variants", default="unwrapped,auto", help="variants of the training steps")
-    p.add_argument("--budgets", default=",".join(map(str, DEFAULT_BUDGETS)),
-                   help="prototype_point_budget values of the approximate variants (approx@B), tiny host")
-    p.add_argument("--big-budgets", default=None, help="the same for the SpatialLM1.1 host (default: --budgets)")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1: robust on a shared CPU)")
+    p.add_argument("--plan", action="append", default=[], metavar="KEY:SPEC", help=PLAN_HELP)
+    p.add_argument("--repeats", type=int, default=3, help="measured repeats per (N, op), tiny host (default 3)")
+    p.add_argument("--big-repeats", type=int, default=2, help="the same, SpatialLM1.1 host (default 2)")
+    p.add_argument("--warmup", type=int, default=0, help="discarded repeats per (N, op), both hosts (default 0)")
+    p.add_argument("--no-case-warmup", action="store_true", help="skip the per-case warm-up (each prefill variant "
+                   "once on the smallest input)")
+    p.add_argument("--budgets", default=",".join(map(str, DEFAULT_BUDGETS["tiny"])),
+                   help="prototype_point_budget values of the approximate variants approx@B, tiny host")
+    p.add_argument("--big-budgets", default=",".join(map(str, DEFAULT_BUDGETS["spatiallm1.1"])),
+                   help="the same, SpatialLM1.1 host")
+    p.add_argument("--big-separate", action="store_true", help="also time 'separate' on the SpatialLM1.1 host")
+    p.add_argument("--big-nograd", action="store_true", help="also time 'nograd' (train_full) on the SpatialLM1.1 host")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1: on a shared CPU more "
+                   "threads than free cores make runs several times slower and noisier)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--scene-seed", type=int, default=DEFAULT_SCENE_SEED)
     p.add_argument("--out", default=str(REPO / "docs" / "perf" / "overhead.json"))
     p.add_argument("--png", default=None, help="plot path (default: --out with .png)")
     p.add_argument("--note", default="", help="free text stored in the JSON (e.g. 'CPU shared with another job')")
-    p.add_argument("--in-process", action="store_true", help="no worker subprocesses (memory figures less honest)")
+    p.add_argument("--in-process", action="store_true", help="run the cases in this process (default: one fresh "
+                   "worker process per (host, encoder))")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     p.add_argument("--worker-out", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     hosts = _names(args.hosts, HOSTS, "hosts")
     encoders = _names(args.encoders, ENCODERS, "encoders")
-    points = _ints(args.points)
-    big_points = _ints(args.big_points) if args.big_points else points
-    ops = _names(args.ops, OPS, "ops")
-    big_ops = _names(args.big_ops, OPS, "big-ops") if args.big_ops else ops
+    specs = dict(QUICK_PLANS if args.quick else DEFAULT_PLANS)
+    for item in args.plan:
+        key, sep, spec = item.partition(":")
+        if not sep or key.split("/")[0] not in HOSTS or ("/" in key and key.split("/", 1)[1] not in ENCODERS):
+            raise SystemExit(f"--plan: expected KEY:SPEC with KEY in {list(HOSTS)} or host/encoder, got {item!r}")
+        specs[key] = spec
+        if "/" not in key:  # a host-wide plan replaces that host's per-encoder defaults
+            for k in [k for k in specs if k.startswith(key + "/") and k not in [i.partition(':')[0] for i in args.plan]]:
+                del specs[k]
+    try:
+        plans = {k: parse_plan(v) for k, v in specs.items()}
+    except ValueError as e:
+        raise SystemExit(f"--plan: {e}") from None
     repeats = {"tiny": args.repeats, "spatiallm1.1": args.big_repeats}
-    warmup = {"tiny": args.warmup, "spatiallm1.1": args.big_warmup}
     if args.quick:
-        points, big_points, big_ops = [10_000, 50_000], [10_000], ["prefill"]
-        repeats, warmup = {"tiny": 3, "spatiallm1.1": 1}, {"tiny": 1, "spatiallm1.1": 0}
-    if min(repeats.values()) < 1 or min(warmup.values()) < 0:
-        raise SystemExit("--repeats must be >= 1 and --warmup >= 0")
+        repeats = {"tiny": 2, "spatiallm1.1": 1}
+    if min(repeats.values()) < 1 or args.warmup < 0 or args.threads < 1:
+        raise SystemExit("--repeats / --big-repeats must be >= 1, --warmup >= 0, --threads >= 1")
     plan = Plan(
-        hosts=hosts, encoders=encoders, points={"tiny": points, "spatiallm1.1": big_points},
-        ops={"tiny": ops, "spatiallm1.1": big_ops}, repeats=repeats, warmup=warmup,
-        budgets={"tiny": _ints(args.budgets), "spatiallm1.1": _ints(args.big_budgets or args.budgets)},
-        threads=args.threads, device=args.device, scene_seed=args.scene_seed,
-        train_variants=_variants(args.train_variants),
+        cases=[(h, e) for h in hosts for e in encoders],
+        plans=plans,
+        repeats=repeats,
+        warmup={"tiny": args.warmup, "spatiallm1.1": args.warmup},
+        budgets={"tiny": _ints(args.budgets), "spatiallm1.1": _ints(args.big_budgets)},
+        separate={"tiny": True, "spatiallm1.1": bool(args.big_separate)},
+        nograd={"tiny": True, "spatiallm1.1": bool(args.big_nograd)},
+        threads=args.threads, device=args.device, scene_seed=args.scene_seed, case_warmup=not args.no_case_warmup,
     )
     return args, plan
 
 
-def _case_kwargs(plan: Plan, host: str, encoder: str) -> Dict[str, Any]:
-    return dict(host=host, encoder=encoder, points=plan.points[host], ops=plan.ops[host], repeats=plan.repeats[host],
-                warmup=plan.warmup[host], budgets=plan.budgets[host], threads=plan.threads, device=plan.device,
-                scene_seed=plan.scene_seed, train_variants=plan.train_variants)
+def case_kwargs(plan: Plan, host: str, encoder: str) -> Dict[str, Any]:
+    """The keyword arguments of :func:`run_case` for one case of ``plan`` (JSON-serializable)."""
+    return dict(host=host, encoder=encoder, plan=plan.case_plan(host, encoder), repeats=plan.repeats[host],
+                warmup=plan.warmup[host],
+                variants=default_variants(host, plan.budgets[host], plan.separate[host], plan.nograd[host]),
+                case_warmup=plan.case_warmup, threads=plan.threads, device=plan.device, scene_seed=plan.scene_seed)
 
 
 def run_worker_subprocess(kwargs: Dict[str, Any]) -> Dict[str, Any]:
-    """Run one case in a fresh Python process (fixed malloc thresholds, thread env set); return its result."""
+    """Run one case in a fresh Python process (thread environment set); return its result."""
     with tempfile.TemporaryDirectory(prefix="rgbb_overhead_") as tmp:
         out = Path(tmp) / "case.json"
-        env = {**os.environ, **WORKER_MALLOC_ENV, "OMP_NUM_THREADS": str(kwargs["threads"]),
-               "MKL_NUM_THREADS": str(kwargs["threads"]), "TOKENIZERS_PARALLELISM": "false"}
+        env = {**os.environ, "OMP_NUM_THREADS": str(kwargs["threads"]), "MKL_NUM_THREADS": str(kwargs["threads"]),
+               "TOKENIZERS_PARALLELISM": "false"}
         cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(kwargs), "--worker-out", str(out)]
         proc = subprocess.run(cmd, env=env)
         if proc.returncode != 0 or not out.is_file():
@@ -852,49 +959,62 @@ def run_worker_subprocess(kwargs: Dict[str, Any]) -> Dict[str, Any]:
 
 
 def run_plan(plan: Plan, in_process: bool = False, log: Callable[[str], None] = print) -> Dict[str, Any]:
-    """Run every (host, encoder) case of ``plan``; returns the report dict (without ``command``)."""
+    """Run every case of ``plan`` with a non-empty plan; returns the report dict (``command``/``note`` unset)."""
     t0 = time.perf_counter()
     machine = machine_info(plan.threads, plan.device)
     results = []
-    for host in plan.hosts:
-        for encoder in plan.encoders:
-            kwargs = _case_kwargs(plan, host, encoder)
-            results.append(run_case(**kwargs, log=log) if in_process else run_worker_subprocess(kwargs))
+    for host, encoder in plan.cases:
+        kwargs = case_kwargs(plan, host, encoder)
+        if not kwargs["plan"]:
+            log(f"[{host}/{encoder}] skipped (empty plan)")
+            continue
+        results.append(run_case(**kwargs, log=log) if in_process else run_worker_subprocess(kwargs))
     machine["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    report = {
+    return {
         "schema": SCHEMA,
         "machine": machine,
-        "settings": {**asdict(plan), "in_process": bool(in_process),
-                     "worker_env": {} if in_process else WORKER_MALLOC_ENV},
+        "settings": {**asdict(plan), "in_process": bool(in_process)},
         "results": results,
-        "targets": {"wall": evaluate_targets(results, "wall"), "cpu": evaluate_targets(results, "cpu")},
+        "targets": {"cpu": evaluate_targets(results, "cpu"), "wall": evaluate_targets(results, "wall")},
         "elapsed_s": time.perf_counter() - t0,
     }
-    return report
 
 
-def print_summary(report: Dict[str, Any], log: Callable[[str], None] = print) -> None:
-    """A table of the median paired ratios [IQR] per case, then the targets."""
-    log(f"\nmachine: {report['machine']['cpu_model']}, {report['machine']['logical_cores']} cores, torch "
-        f"{report['machine']['torch']}, {report['machine']['torch_threads']} thread(s), {report['machine']['device']}")
-    log(f"{'host/encoder':<22}{'N':>7}{'f':>6}{'op':>14}{'variant':>10}  {'wall':<22}{'cpu':<22}{'encoder wall':<22}"
-        f"{'peak':<22}")
+def _fmt_bytes(n: Optional[float]) -> str:
+    return "n/a" if n is None else f"{n / 2**20:.0f} MiB"
+
+
+def summary_lines(report: Dict[str, Any]) -> List[str]:
+    """Human-readable tables: median paired ratio [IQR] per case, row and variant, then the targets."""
+    m = report["machine"]
+    lines = [f"machine: {m['cpu_model']}, {m['logical_cores']} cores, torch {m['torch']}, {m['torch_threads']} "
+             f"thread(s), device {m['device']}; load average {m.get('load_average_at_start')} -> "
+             f"{m.get('load_average_at_end')}",
+             f"{'host/encoder':<21}{'N':>7}{'f':>6}{'op':>13}{'variant':>12}  {'cpu':<21}{'wall':<21}"
+             f"{'encoder cpu':<21}{'encoder wall':<21}{'peak':<21}{'unwrapped cpu / peak':<22}"]
     for case in report["results"]:
         for row in case["rows"]:
+            u_cpu = float(np.median([r["unwrapped"]["cpu_s"] for r in row["repeats"]]))
+            u_peak = np.median([r["unwrapped"]["peak_bytes"] or 0 for r in row["repeats"]])
             for v, s in row["ratios"].items():
-                log(f"{case['host'] + '/' + case['encoder']:<22}{row['n_points']:>7}{row['foreground_fraction']:>6.2f}"
-                    f"{row['op']:>14}{v:>10}  {_fmt(s['wall_s']):<22}{_fmt(s['cpu_s']):<22}"
-                    f"{_fmt(s['encoder_wall_s']):<22}{_fmt(s['peak_bytes']):<22}")
+                lines.append(f"{case['host'] + '/' + case['encoder']:<21}{row['n_points']:>7}"
+                             f"{row['foreground_fraction']:>6.2f}{row['op']:>13}{v:>12}  {_fmt(s['cpu_s']):<21}"
+                             f"{_fmt(s['wall_s']):<21}{_fmt(s['encoder_cpu_s']):<21}{_fmt(s['encoder_wall_s']):<21}"
+                             f"{_fmt(s['peak_bytes']):<21}{u_cpu:.1f} s / {_fmt_bytes(u_peak)}")
             for v, agree in row["prototypes"].items():
-                log(f"{'':<49}prototypes {v}: cosine min {agree['cosine_min']:.5f}, max |diff| {agree['max_abs_diff']:.2e}"
-                    f" (exact prototypes of different groups: cosine up to {row.get('exact_cross_group_cosine_max') or 0:.4f})")
+                lines.append(f"{'':<47}prototypes {v}: cosine min {agree['cosine_min']:.5f}, max |diff| "
+                             f"{agree['max_abs_diff']:.2e} (exact prototypes of different groups: cosine up to "
+                             f"{row.get('exact_cross_group_cosine_max') or 0:.4f})")
     for basis, targets in report["targets"].items():
-        met = sum(t["met"] for t in targets)
-        log(f"\ntargets ({basis} basis): {met}/{len(targets)} met")
+        lines.append("")
+        lines.append(f"targets ({basis} basis): {sum(t['met'] for t in targets)}/{len(targets)} met")
         for t in targets:
-            extra = f" cos {t['cosine_min']:.4f}" if t.get("cosine_min") is not None else ""
-            log(f"  {'MET ' if t['met'] else 'MISS'} {t['target']:<38} {t['host']}/{t['encoder']} N={t['n_points']} "
-                f"{t['op']}: {t['value']:.3f} (limit {t['limit']:.3f}){extra}")
+            extra = f"  cosine {t['cosine_min']:.4f}" if t.get("cosine_min") is not None else ""
+            extra += f"  = {t['ratio_to_floor']:.3f} x floor {t['floor']:.3f}" if "floor" in t else ""
+            lines.append(f"  {'MET ' if t['met'] else 'MISS'} {t['target']:<37} {t['host']}/{t['encoder']} "
+                         f"N={t['n_points']} {t['op']} {t.get('variant', '')}: {t['value']:.3f} "
+                         f"[IQR {t['iqr'][0]:.3f}-{t['iqr'][1]:.3f}, n={t['n']}] (limit {t['limit']:.3f}){extra}")
+    return lines
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -905,16 +1025,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         Path(args.worker_out).write_text(json.dumps(result))
         return 0
     report = run_plan(plan, in_process=args.in_process, log=lambda m: print(m, flush=True))
-    report["command"] = " ".join([Path(sys.executable).name, *([sys.argv[0]] if argv is None else ["overhead.py"]),
-                                  *(sys.argv[1:] if argv is None else list(argv))])
+    report["command"] = " ".join(["python", "benchmarks/overhead.py", *(sys.argv[1:] if argv is None else list(argv))])
     report["note"] = args.note
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1))
     png = Path(args.png) if args.png else out.with_suffix(".png")
     plot(report["results"], png)
-    print_summary(report)
-    print(f"\nwrote {out} and {png} in {report['elapsed_s'] / 60:.1f} min")
+    lines = summary_lines(report)
+    out.with_suffix(".txt").write_text("\n".join([report["command"], report["note"], *lines]) + "\n")
+    print("\n".join(lines))
+    print(f"\nwrote {out}, {png} and {out.with_suffix('.txt')} in {report['elapsed_s'] / 60:.1f} min")
     return 0
 
 

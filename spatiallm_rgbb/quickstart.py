@@ -18,8 +18,14 @@ from typing import Optional
 import torch
 
 
-def run_quickstart(out_dir: Optional[str] = None, steps: int = 4, seed: int = 0, verbose: bool = True) -> dict:
-    """Run the quickstart; returns what it measured (losses per step, max logit difference after reload, ...)."""
+def run_quickstart(
+    out_dir: Optional[str] = None, steps: int = 4, seed: int = 0, verbose: bool = True, threads: Optional[int] = 1
+) -> dict:
+    """Run the quickstart; returns what it measured (losses per step, max logit difference after reload, ...).
+
+    ``threads``: torch intra-op threads (1 by default: the tiny model is fastest on one thread, and on a busy
+    machine several threads spin-wait); None leaves torch's setting alone.
+    """
     from transformers import Trainer, TrainerCallback, TrainingArguments
 
     import spatiallm_rgbb
@@ -29,6 +35,8 @@ def run_quickstart(out_dir: Optional[str] = None, steps: int = 4, seed: int = 0,
 
     say = print if verbose else (lambda *a, **k: None)
     t0 = time.perf_counter()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
     torch.manual_seed(seed)
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="rgbb_quickstart_"))
 
@@ -103,9 +111,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default: a temporary folder)")
     p.add_argument("--steps", type=int, default=4, help="Trainer steps")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the tiny model is fastest on 1)")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    result = run_quickstart(args.out, steps=args.steps, seed=args.seed)
+    result = run_quickstart(args.out, steps=args.steps, seed=args.seed, threads=args.threads)
     return 0 if result["reload_max_abs_diff"] == 0.0 else 1

@@ -63,24 +63,41 @@ def test_make_input_reports_the_foreground_fraction_of_its_rows(tokenizer):
         bench.make_input(10, tokenizer)
 
 
-def test_quick_plan_and_bad_arguments():
-    _, plan = bench.parse_args(["--quick"])
-    assert plan.points == {"tiny": [10_000, 50_000], "spatiallm1.1": [10_000]}
-    assert plan.ops["spatiallm1.1"] == ["prefill"] and plan.threads == 1
-    with pytest.raises(SystemExit):
-        bench.parse_args(["--hosts", "huge"])
-    with pytest.raises(SystemExit):
-        bench.parse_args(["--train-variants", "approx"])
+def test_plans_and_bad_arguments():
+    assert bench.parse_plan("prefill=10000,5e4; train_full=100") == {"prefill": [10_000, 50_000], "train_full": [100]}
+    assert bench.parse_plan("") == {}
+    for bad in ("decode=10", "prefill", "prefill=10"):
+        with pytest.raises(ValueError, match="plan entry"):
+            bench.parse_plan(bad)
+    _, quick = bench.parse_args(["--quick"])
+    assert quick.case_plan("tiny", "utonia") == {"prefill": [10_000, 50_000], "train_frozen": [10_000],
+                                                 "train_full": [10_000]}
+    assert quick.case_plan("spatiallm1.1", "sonata") == {"prefill": [10_000]}
+    assert quick.case_plan("spatiallm1.1", "utonia") == {}  # skipped
+    assert quick.threads == 1 and quick.repeats == {"tiny": 2, "spatiallm1.1": 1}
+    _, full = bench.parse_args(["--plan", "tiny/utonia:prefill=2000", "--big-separate"])
+    assert full.case_plan("tiny", "utonia") == {"prefill": [2000]}
+    assert full.case_plan("tiny", "sonata")["train_frozen"] == [10_000, 100_000]
+    kwargs = bench.case_kwargs(full, "spatiallm1.1", "sonata")
+    assert kwargs["variants"]["prefill"] == ["unwrapped", "auto", "separate", "approx@8192"]
+    assert kwargs["variants"]["train_full"] == ["unwrapped", "auto"]
+    assert bench.case_kwargs(full, "tiny", "sonata")["variants"]["train_full"] == ["unwrapped", "auto", "nograd"]
+    json.dumps(kwargs)  # shipped to the worker process as JSON
+    for argv in (["--hosts", "huge"], ["--plan", "tiny:decode=10"], ["--plan", "big:prefill=100"], ["--repeats", "0"]):
+        with pytest.raises(SystemExit):
+            bench.parse_args(argv)
 
 
 def test_smoke_run_structure_and_paired_ratios(tmp_path):
-    case = bench.run_case("tiny", "sonata", points=[1500], ops=["prefill", "train_frozen"], repeats=2, warmup=0,
-                          budgets=[128], threads=1, log=lambda m: None)
+    plan = {"prefill": [1500], "train_frozen": [1500]}
+    case = bench.run_case("tiny", "sonata", plan=plan, repeats=2, warmup=0, budgets=[128], case_warmup=False,
+                          threads=1, log=lambda m: None)
     json.dumps(case)  # the worker ships it as JSON
     assert case["host"] == "tiny" and case["encoder"] == "sonata" and case["threads"] == 1
     assert [r["op"] for r in case["rows"]] == ["prefill", "train_frozen"]
     prefill, train = case["rows"]
     assert prefill["variants"] == ["unwrapped", "auto", "separate", "approx@128"]
+    assert case["plan"] == plan and case["inputs"][0]["n_points"] == 1500
     assert train["variants"] == ["unwrapped", "auto"]
     assert prefill["floor"] == pytest.approx(1 + prefill["foreground_fraction"])
     for row in case["rows"]:
@@ -116,14 +133,19 @@ def test_smoke_run_structure_and_paired_ratios(tmp_path):
     assert -1.0 <= prefill["prototypes"]["approx@128"]["cosine_min"] <= 1.0
     assert -1.0 <= prefill["exact_cross_group_cosine_max"] < 0.9999  # different groups differ
 
-    targets = bench.evaluate_targets([case], "wall")
+    targets = bench.evaluate_targets([case], "cpu")
     names = {t["target"] for t in targets}
     assert {"encoder_exact_within_10pct_of_floor", "approx_encoder_le_1.25_cos_ge_0.99", "train_frozen_le_1.15"} <= names
     assert all(isinstance(t["met"], bool) for t in targets)
     enc = next(t for t in targets if t["target"] == "encoder_exact_within_10pct_of_floor")
-    assert enc["value"] == prefill["ratios"]["auto"]["encoder_wall_s"]["median"]
+    assert enc["value"] == prefill["ratios"]["auto"]["encoder_cpu_s"]["median"]
     assert enc["met"] == (enc["value"] <= 1.10 * prefill["floor"])
 
     png = tmp_path / "overhead.png"
     bench.plot([case], png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = {"machine": bench.machine_info(1, "cpu"), "results": [case],
+              "targets": {"cpu": targets, "wall": bench.evaluate_targets([case], "wall")}}
+    lines = bench.summary_lines(report)
+    assert any("approx@128" in line and "prefill" in line for line in lines)
+    assert any(line.startswith("targets (cpu basis)") for line in lines)
