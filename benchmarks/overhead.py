@@ -56,7 +56,7 @@ DEFAULT_SCENE_SEED = 6  # synth scene with foreground fraction ~0.63-0.67 (2 roo
 NUM_BINS = 1280
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_PLANS = {
-    "tiny": "prefill=10000,50000,100000;train_frozen=10000,100000;train_full=10000,100000",
+    "tiny": "prefill=10000,50000,100000;train_frozen=10000,50000;train_full=10000,50000",
     "spatiallm1.1": "prefill=10000,50000,100000;train_frozen=50000;train_full=10000",
     "spatiallm1.1/utonia": "prefill=50000",
 }
@@ -616,8 +616,9 @@ def run_case(host: str, encoder: str, plan: Dict[str, List[int]], repeats: int, 
 
     Args:
         plan: op -> point counts (see :func:`parse_plan`).
-        repeats / warmup: measured / discarded repeats per (point count, op); within a repeat every variant runs
-            once, the order reversed on odd repeats.
+        repeats: measured repeats per (point count, op); within a repeat every variant runs once, the order
+            reversed on odd repeats (ABBA).
+        warmup: discarded repeats before the first op of each point count (a new input size touches new memory).
         variants: op -> variant names (default :func:`default_variants` with ``budgets``); "unwrapped" is added.
         case_warmup: first run every prefill variant once on the smallest input (discarded).
     Returns:
@@ -651,9 +652,10 @@ def run_case(host: str, encoder: str, plan: Dict[str, List[int]], repeats: int, 
     rows = []
     for n in points:
         inp = inputs[n]
-        for op in [o for o in OPS if n in plan.get(o, ())]:
+        for i, op in enumerate([o for o in OPS if n in plan.get(o, ())]):
             t1 = time.perf_counter()
-            kept, protos = _run_sequence(model, inp, op, variants[op], repeats, warmup, timer, memory, switcher, dev)
+            kept, protos = _run_sequence(model, inp, op, variants[op], repeats, warmup if i == 0 else 0, timer, memory,
+                                         switcher, dev)
             row = {
                 "n_points": n,
                 "foreground_fraction": inp.foreground_fraction,
@@ -792,6 +794,8 @@ def plot(results: Sequence[Dict[str, Any]], path: Path, basis: str = "cpu") -> N
                 variants = [v for v in rows[0]["variants"] if v != "unwrapped"]
                 if fld == "peak_bytes":
                     variants = ["auto"]
+                elif fld == t and op == "prefill":
+                    variants = [v for v in variants if not v.startswith(APPROX_PREFIX)]
                 for i, v in enumerate(variants):
                     xs, ys, lo, hi = [], [], [], []
                     for r in rows:
@@ -823,6 +827,9 @@ def plot(results: Sequence[Dict[str, Any]], path: Path, basis: str = "cpu") -> N
             ax.set_ylabel("wrapped / unwrapped (median, IQR)")
         ax.set_title(title, fontsize=10)
         ax.set_xscale("log")
+        ticks = sorted({r["n_points"] for case in results for r in case["rows"]})
+        ax.set_xticks(ticks, [f"{n // 1000}k" if n >= 1000 else str(n) for n in ticks])
+        ax.minorticks_off()
         ax.set_xlabel("points")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
@@ -883,7 +890,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace
     p.add_argument("--plan", action="append", default=[], metavar="KEY:SPEC", help=PLAN_HELP)
     p.add_argument("--repeats", type=int, default=3, help="measured repeats per (N, op), tiny host (default 3)")
     p.add_argument("--big-repeats", type=int, default=2, help="the same, SpatialLM1.1 host (default 2)")
-    p.add_argument("--warmup", type=int, default=0, help="discarded repeats per (N, op), both hosts (default 0)")
+    p.add_argument("--warmup", type=int, default=1, help="discarded repeats before the first op of each point "
+                   "count, tiny host (default 1)")
+    p.add_argument("--big-warmup", type=int, default=0, help="the same, SpatialLM1.1 host (default 0; its runs are "
+                   "long enough for first-touch costs to vanish in them)")
     p.add_argument("--no-case-warmup", action="store_true", help="skip the per-case warm-up (each prefill variant "
                    "once on the smallest input)")
     p.add_argument("--budgets", default=",".join(map(str, DEFAULT_BUDGETS["tiny"])),
@@ -901,6 +911,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace
     p.add_argument("--note", default="", help="free text stored in the JSON (e.g. 'CPU shared with another job')")
     p.add_argument("--in-process", action="store_true", help="run the cases in this process (default: one fresh "
                    "worker process per (host, encoder))")
+    p.add_argument("--replot", default=None, metavar="JSON", help="only redraw the PNG and the text summary of a "
+                   "finished run's JSON (written next to it)")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     p.add_argument("--worker-out", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -922,13 +934,13 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace
     repeats = {"tiny": args.repeats, "spatiallm1.1": args.big_repeats}
     if args.quick:
         repeats = {"tiny": 2, "spatiallm1.1": 1}
-    if min(repeats.values()) < 1 or args.warmup < 0 or args.threads < 1:
-        raise SystemExit("--repeats / --big-repeats must be >= 1, --warmup >= 0, --threads >= 1")
+    if min(repeats.values()) < 1 or min(args.warmup, args.big_warmup) < 0 or args.threads < 1:
+        raise SystemExit("--repeats / --big-repeats must be >= 1, --warmup / --big-warmup >= 0, --threads >= 1")
     plan = Plan(
         cases=[(h, e) for h in hosts for e in encoders],
         plans=plans,
         repeats=repeats,
-        warmup={"tiny": args.warmup, "spatiallm1.1": args.warmup},
+        warmup={"tiny": args.warmup, "spatiallm1.1": args.big_warmup},
         budgets={"tiny": _ints(args.budgets), "spatiallm1.1": _ints(args.big_budgets)},
         separate={"tiny": True, "spatiallm1.1": bool(args.big_separate)},
         nograd={"tiny": True, "spatiallm1.1": bool(args.big_nograd)},
@@ -1023,6 +1035,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         kwargs = json.loads(args.worker)
         result = run_case(**kwargs, log=lambda m: print(m, flush=True))
         Path(args.worker_out).write_text(json.dumps(result))
+        return 0
+    if args.replot:
+        src = Path(args.replot)
+        report = json.loads(src.read_text())
+        plot(report["results"], src.with_suffix(".png"))
+        lines = summary_lines(report)
+        src.with_suffix(".txt").write_text("\n".join([report.get("command", ""), report.get("note", ""), *lines]) + "\n")
+        print("\n".join(lines))
         return 0
     report = run_plan(plan, in_process=args.in_process, log=lambda m: print(m, flush=True))
     report["command"] = " ".join(["python", "benchmarks/overhead.py", *(sys.argv[1:] if argv is None else list(argv))])

@@ -110,6 +110,21 @@ def test_decode_to_layout_undoes_bins_and_shift():
     assert math.isclose(b.angle_z, 160 / 320 * 2 * 6.2832 - 6.2832, abs_tol=1e-9)
 
 
+def test_token_line_kinds_follow_the_lines():
+    from spatiallm_rgbb.bench.run import token_line_kinds
+    from spatiallm_rgbb.models.tokenizer import build_layout_tokenizer
+
+    tok = build_layout_tokenizer()
+    text = "wall_0=Wall(1,2,0,3,4,0,5,6)\ndoor_0=Door(wall_0,1,2,3,4,5)\nbbox_0=Bbox(sofa,1,2,3,4,5,6,7)"
+    ids, kinds = token_line_kinds(tok, text)
+    assert ids == tok(text, add_special_tokens=False)["input_ids"] and len(kinds) == len(ids)
+    decoded = {k: tok.decode([i for i, kk in zip(ids, kinds) if kk == k]) for k in ("wall", "door", "box")}
+    assert decoded["wall"].strip() == "wall_0=Wall(1,2,0,3,4,0,5,6)"
+    assert decoded["door"].strip() == "door_0=Door(wall_0,1,2,3,4,5)"
+    assert decoded["box"] == "bbox_0=Bbox(sofa,1,2,3,4,5,6,7)"
+    assert set(kinds) == {"wall", "door", "box"}
+
+
 # ---------------------------------------------------------------------------------------------- report
 def _task(variant, seed, f1, cond="base"):
     metrics = {"layout_f1@0.25": f1, "box_f1@0.25": None}
@@ -157,7 +172,8 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     assert rows["raw"]["seeds"] == [0, 1] and rows["naive_fusion"]["seeds"] == [0]
     assert rows["full"]["trainable"] > rows["raw"]["trainable"] and rows["raw"]["plugin_params"] == 0
     assert data["reference"]["gt_quantized"]["layout_f1@0.25"] == pytest.approx(1.0)
-    for key in ("layout_f1@0.25", "box_f1@0.5", "thin_recall@0.5", "lowsupport_box_f1@0.25"):
+    assert rows["full"]["metrics"]["nll_all"]["mean"] > 0
+    for key in ("layout_f1@0.25", "box_f1@0.5", "thin_recall@0.5", "lowsupport_box_f1@0.25", "nll_opening"):
         assert key in rows["full"]["metrics"]
     md = (tmp_path / "bench" / "results.md").read_text()
     assert "Honesty" in md and "Smoke run" in md

@@ -77,7 +77,7 @@ def test_plans_and_bad_arguments():
     assert quick.threads == 1 and quick.repeats == {"tiny": 2, "spatiallm1.1": 1}
     _, full = bench.parse_args(["--plan", "tiny/utonia:prefill=2000", "--big-separate"])
     assert full.case_plan("tiny", "utonia") == {"prefill": [2000]}
-    assert full.case_plan("tiny", "sonata")["train_frozen"] == [10_000, 100_000]
+    assert full.case_plan("tiny", "sonata")["train_frozen"] == [10_000, 50_000]
     kwargs = bench.case_kwargs(full, "spatiallm1.1", "sonata")
     assert kwargs["variants"]["prefill"] == ["unwrapped", "auto", "separate", "approx@8192"]
     assert kwargs["variants"]["train_full"] == ["unwrapped", "auto"]

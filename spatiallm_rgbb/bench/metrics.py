@@ -9,7 +9,9 @@ Keys (all floats in [0, 1] or None when the evaluated scenes hold nothing of tha
 * slices (not mutually exclusive, boundary ties included): ``thin_recall@0.5`` (GT doors/windows with width <=
   Q1, share matched at 2D IoU 0.5), ``cluttered_box_f1@0.25`` (scenes with furniture count >= Q3),
   ``lowsupport_box_f1@0.25`` (scenes with point count <= Q1);
-* ``valid_line_rate``: share of generated non-empty lines that parse as layout entities (added by the runner).
+* ``valid_line_rate``: share of generated non-empty lines that parse as layout entities (added by the runner);
+* ``nll_wall`` / ``nll_opening`` / ``nll_box`` / ``nll_all``: teacher-forced held-out next-token loss (nats per
+  token) of the ground-truth answer, per kind of layout line (added by the runner; lower is better).
 """
 
 from __future__ import annotations
@@ -39,9 +41,17 @@ SLICE_METRICS: Tuple[Tuple[str, str], ...] = (
     ("cluttered_box_f1@0.25", "Cluttered: box F1@.25"),
     ("lowsupport_box_f1@0.25", "Low support: box F1@.25"),
 )
+NLL_METRICS: Tuple[Tuple[str, str], ...] = (
+    ("nll_wall", "NLL wall lines"),
+    ("nll_opening", "NLL door/window lines"),
+    ("nll_box", "NLL box lines"),
+    ("nll_all", "NLL all"),
+)
 # metrics where lower is better
-LOWER_IS_BETTER = frozenset({"layout_miss@0.25", "opening_miss@0.25", "box_miss@0.25"})
-HEADLINE_METRICS = ("layout_f1@0.25", "layout_f1@0.5", "box_f1@0.25", "box_f1@0.5", "opening_miss@0.25")
+LOWER_IS_BETTER = frozenset({"layout_miss@0.25", "opening_miss@0.25", "box_miss@0.25", "nll_wall", "nll_opening",
+                             "nll_box", "nll_all"})
+HEADLINE_METRICS = ("layout_f1@0.25", "layout_f1@0.5", "box_f1@0.25", "box_f1@0.5", "opening_miss@0.25",
+                    "nll_opening", "nll_box")
 
 
 def _get(d: Mapping[str, Any], *path: str) -> Optional[float]:

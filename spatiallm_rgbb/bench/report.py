@@ -15,10 +15,10 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .metrics import HEADLINE_METRICS, LOWER_IS_BETTER, METRICS, SLICE_METRICS
+from .metrics import HEADLINE_METRICS, LOWER_IS_BETTER, METRICS, NLL_METRICS, SLICE_METRICS
 from .variants import VARIANTS, default_controls
 
-ALL_METRICS = METRICS + SLICE_METRICS + (("valid_line_rate", "Valid lines"),)
+ALL_METRICS = METRICS + SLICE_METRICS + NLL_METRICS + (("valid_line_rate", "Valid lines"),)
 LABELS = dict(ALL_METRICS)
 VARIANT_LABELS = {v.name: v.label for v in VARIANTS}
 COMPARISONS: Tuple[Tuple[str, str, str], ...] = (
@@ -201,8 +201,13 @@ def render_markdown(bench: Mapping[str, Any], rows: Mapping[str, Mapping], check
               "furniture count >= Q3; low support: scenes with point count <= Q1 (test split, ties included).", ""]
     order = [v.name for v in VARIANTS] + [k for k in rows if "@" in k]
     lines += _table(rows, [k for k in order if k in rows], SLICE_METRICS + (("valid_line_rate", "Valid lines"),)) + [""]
+    lines += ["## Teacher-forced held-out loss (diagnostic)", "",
+              "Next-token loss (nats / token, lower is better) of the ground-truth test answers, per kind of layout "
+              "line: low-variance evidence of whether an input makes the right layout more likely, also where greedy "
+              "decoding does not yet reach the IoU thresholds. Not a paper metric.", ""]
+    lines += _table(rows, [k for k in order if k in rows], NLL_METRICS) + [""]
     lines += ["## Backbone swap (Utonia-like encoder, installed with `swap_backbone` before training)", ""]
-    lines += _table(rows, ["raw", "full", "utonia_raw", "utonia_full"], METRICS[6:]) + [""]
+    lines += _table(rows, ["raw", "full", "utonia_raw", "utonia_full"], METRICS[6:] + NLL_METRICS[1:3]) + [""]
     lines += ["## Efficiency", "",
               "| Variant | trainable params | plugin / fusion params | train time (s) | final train loss | "
               "latency (s / scene) | prefill (s) | new tokens | encoder forwards |", "|---|---|---|---|---|---|---|---|---|"]
@@ -290,7 +295,8 @@ def plot_metric_bars(rows: Mapping[str, Mapping], metric: str, path: Path) -> Op
     ax.set_xticklabels(keys, rotation=45, ha="right", fontsize=8)
     ax.set_ylabel(LABELS.get(metric, metric))
     top = max(m + e for m, e in zip(means, errs))
-    ax.set_ylim(0, max(1e-3, min(1.05, top * 1.15 + 0.02)))
+    bounded = not metric.startswith("nll_")
+    ax.set_ylim(0, max(1e-3, min(1.05, top * 1.15 + 0.02) if bounded else top * 1.15))
     ax.set_title(f"{LABELS.get(metric, metric)} (mean ± seed std; grey raw, red inference-only controls)", fontsize=9)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()

@@ -420,6 +420,64 @@ def generate_layouts(model, dataset, records: list, tokenizer, cfg: BenchConfig,
     }
 
 
+LINE_KINDS = (("wall", "wall_"), ("door", "door_"), ("window", "window_"), ("box", "bbox_"))
+
+
+def token_line_kinds(tokenizer, answer: str) -> Tuple[List[int], List[str]]:
+    """Token ids of ``answer`` and, per token, the kind of layout line it belongs to (``wall``, ``door``,
+    ``window``, ``box`` or ``other``); a line's newline belongs to that line."""
+    enc = tokenizer(answer, add_special_tokens=False, return_offsets_mapping=True)
+    line_kind = []
+    for line in answer.split("\n"):
+        kind = next((k for k, prefix in LINE_KINDS if line.startswith(prefix)), "other")
+        line_kind += [kind] * (len(line) + 1)
+    kinds = [line_kind[start] if start < len(line_kind) else "other" for start, _ in enc["offset_mapping"]]
+    return list(enc["input_ids"]), kinds
+
+
+def teacher_forced_nll(model, dataset, records: list, tokenizer, cfg: BenchConfig, keep_code: bool) -> Dict[str, Any]:
+    """Held-out next-token loss (nats / token) of the ground-truth answers, split by the kind of layout line:
+    ``nll_wall``, ``nll_opening`` (doors and windows), ``nll_box``, ``nll_all`` (every answer token, end included).
+
+    A low-variance diagnostic beside the F1 of free decoding: it shows whether a variant's input makes the right
+    answer more likely even where greedy decoding does not yet get the geometry within the IoU thresholds.
+    """
+    import torch
+    import torch.nn.functional as F
+
+    from ..data.dataset import training_layout_text
+
+    sums: Dict[str, float] = {}
+    counts: Dict[str, int] = {}
+    model.eval()
+    for i, rec in enumerate(records):
+        sample = dataset[i]
+        labels = sample["labels"]
+        target = labels[labels != -100]
+        loaded = rec.load()
+        offset = np.asarray(loaded.points, dtype=np.float64).min(axis=0)
+        ids, kinds = token_line_kinds(tokenizer, training_layout_text(loaded.layout, offset, cfg.num_bins))
+        n_end = len(target) - len(ids)
+        if n_end < 0 or target[: len(ids)].tolist() != ids:
+            raise RuntimeError(f"scene {rec.scene_id}: re-tokenized answer does not match the dataset's labels")
+        kinds = kinds + ["end"] * n_end
+        clouds = sample["point_clouds"][None]
+        if not keep_code:
+            clouds = clouds[..., :HOST_COLUMNS]
+        with torch.no_grad():
+            logits = model(input_ids=sample["input_ids"][None], attention_mask=sample["attention_mask"][None],
+                           point_clouds=clouds).logits[0]
+        a = len(target)
+        nll = F.cross_entropy(logits[-a - 1:-1].float(), target, reduction="none").tolist()
+        for kind, value in zip(kinds, nll):
+            for key in {"wall": ("wall",), "door": ("opening",), "window": ("opening",), "box": ("box",)}.get(kind, ()):
+                sums[key] = sums.get(key, 0.0) + value
+                counts[key] = counts.get(key, 0) + 1
+            sums["all"] = sums.get("all", 0.0) + value
+            counts["all"] = counts.get("all", 0) + 1
+    return {f"nll_{k}": sums[k] / counts[k] if counts.get(k) else None for k in ("wall", "opening", "box", "all")}
+
+
 def evaluate_predictions(meta_csv: Path, gt_dir: Path, pred_dir: Path) -> Tuple[Dict[str, Any], Dict[str, Any]]:
     """(flat summary, full ``evaluate`` result) of one prediction folder."""
     from ..eval import evaluate
@@ -527,6 +585,7 @@ def run_task(cfg: BenchConfig, task: Task, log: Log = print) -> Dict[str, Any]:
                                measure_prefill=control is None)
         summary, full = evaluate_predictions(meta_csv, gt_dir, cdir / "pred")
         summary["valid_line_rate"] = gen["valid_line_rate"]
+        summary.update(teacher_forced_nll(model, ds, test_recs, tokenizer, cfg, variant.uses_code))
         write_json(cdir / "eval.json", full)
         conditions[name] = {"metrics": summary, "generation": gen,
                             "control": None if control is None else {"kind": control.kind, "value": control.value,
