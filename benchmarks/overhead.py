@@ -49,7 +49,7 @@ SCHEMA = "spatiallm_rgbb.benchmarks.overhead/1"
 HOSTS = ("tiny", "spatiallm1.1")
 ENCODERS = ("sonata", "utonia")
 OPS = ("prefill", "train_frozen", "train_full")
-EXACT_VARIANTS = ("unwrapped", "auto", "separate", "nograd")
+EXACT_VARIANTS = ("unwrapped", "auto", "separate", "nograd", "codefrozen")
 APPROX_PREFIX = "approx@"  # "approx@4096": prototype_point_budget=4096
 DEFAULT_POINTS = (10_000, 50_000, 100_000)
 DEFAULT_SCENE_SEED = 6  # synth scene with foreground fraction ~0.63-0.67 (2 rooms, 33 m^2)
@@ -160,18 +160,20 @@ def make_input(n_points: int, tokenizer, scene_seed: int = DEFAULT_SCENE_SEED, s
 
 
 # ------------------------------------------------------------------------------------------------------- hosts
-def build_host(size: str, encoder: str, seed: int = 0):
+def build_host(size: str, encoder: str, seed: int = 0, vocab_size: Optional[int] = None):
     """The reference host of ``size`` ("tiny" | "spatiallm1.1") with a Sonata-like or Utonia-like encoder.
 
     Random weights (seeded); drop path 0 and no order shuffling, so every run computes the same thing.
-    Returns ``(model, tokenizer)`` in eval mode.
+    ``vocab_size`` widens the embedding / LM head beyond the reference tokenizer's 600 tokens (Qwen2: 151936);
+    the extra rows are never indexed. Returns ``(model, tokenizer)`` in eval mode.
     """
     import spatiallm_rgbb as rgbb
     from spatiallm_rgbb.models.reference import build_reference_host
 
     if encoder not in ENCODERS:
         raise ValueError(f"encoder must be one of {ENCODERS}, got {encoder!r}")
-    model, tokenizer = build_reference_host(size, seed=seed)
+    overrides = {"vocab_size": int(vocab_size)} if vocab_size else None
+    model, tokenizer = build_reference_host(size, seed=seed, llm_overrides=overrides)
     if encoder == "utonia":
         from spatiallm_rgbb.models.utonia_like import utonia_like_base, utonia_like_tiny
 
@@ -190,7 +192,7 @@ def approx_variant(budget: int) -> str:
 
 
 def check_variant(variant: str) -> str:
-    """``variant`` if it is "unwrapped", "auto", "separate", "nograd" or "approx@<budget>"; else ValueError."""
+    """``variant`` if it is "unwrapped", "auto", "separate", "nograd", "codefrozen" or "approx@<budget>"."""
     if variant in EXACT_VARIANTS:
         return variant
     if variant.startswith(APPROX_PREFIX) and variant[len(APPROX_PREFIX):].isdigit() and int(variant[len(APPROX_PREFIX):]) >= 1:
@@ -201,11 +203,13 @@ def check_variant(variant: str) -> str:
 def variant_config(variant: str):
     """The ``RGBBConfig`` of a wrapped variant: "auto" (the default), "separate" (one encoder call per group),
     "nograd" (``prototype_grad="never"``: filtered passes without autograd even when the encoder trains),
+    "codefrozen" (the default config, the stem's code columns frozen by :class:`VariantSwitcher`: what a frozen
+    encoder costs when the code weight does not train, cf. /work/notes/perf_patch.diff),
     "approx@<budget>" (``prototype_point_budget=budget``)."""
     from spatiallm_rgbb import RGBBConfig
 
     check_variant(variant)
-    if variant == "auto":
+    if variant in ("auto", "codefrozen"):
         return RGBBConfig()
     if variant == "separate":
         return RGBBConfig(prototype_passes="separate")
@@ -256,6 +260,8 @@ class VariantSwitcher:
             self.state = {k: v.detach().clone() for k, v in plugin.state_dict().items()}
         else:
             plugin.load_state_dict(self.state)
+        if variant == "codefrozen":
+            plugin.code_stem.weight.requires_grad_(False)
         plugin.shift.register_forward_pre_hook(self.capture)
 
     def calls(self) -> Dict[str, int]:
@@ -580,10 +586,12 @@ def parse_plan(spec: str) -> Dict[str, List[int]]:
     return plan
 
 
-def default_variants(host: str, budgets: Sequence[int], separate: bool = True, nograd: bool = True) -> Dict[str, List[str]]:
-    """Variants per op: prefill unwrapped/auto(/separate)/approx@B; training unwrapped/auto (+nograd when trained)."""
+def default_variants(host: str, budgets: Sequence[int], separate: bool = True, nograd: bool = True,
+                     codefrozen: bool = False) -> Dict[str, List[str]]:
+    """Variants per op: prefill unwrapped/auto(/separate)/approx@B; training unwrapped/auto (+nograd when the
+    encoder trains, +codefrozen when it is frozen)."""
     prefill = ["unwrapped", "auto"] + (["separate"] if separate else []) + [approx_variant(b) for b in budgets]
-    return {"prefill": prefill, "train_frozen": ["unwrapped", "auto"],
+    return {"prefill": prefill, "train_frozen": ["unwrapped", "auto"] + (["codefrozen"] if codefrozen else []),
             "train_full": ["unwrapped", "auto"] + (["nograd"] if nograd else [])}
 
 
@@ -611,7 +619,7 @@ def _run_sequence(model, inp: BenchInput, op: str, variants: Sequence[str], repe
 def run_case(host: str, encoder: str, plan: Dict[str, List[int]], repeats: int, warmup: int = 0,
              variants: Optional[Dict[str, List[str]]] = None, budgets: Sequence[int] = (4096,),
              case_warmup: bool = True, threads: int = 1, device: str = "cpu", scene_seed: int = DEFAULT_SCENE_SEED,
-             log: Callable[[str], None] = print, seed: int = 0) -> Dict[str, Any]:
+             log: Callable[[str], None] = print, seed: int = 0, vocab_size: Optional[int] = None) -> Dict[str, Any]:
     """Benchmark one (host, encoder): build the host once, then every (point count, op) of ``plan``.
 
     Args:
@@ -621,6 +629,7 @@ def run_case(host: str, encoder: str, plan: Dict[str, List[int]], repeats: int, 
         warmup: discarded repeats before the first op of each point count (a new input size touches new memory).
         variants: op -> variant names (default :func:`default_variants` with ``budgets``); "unwrapped" is added.
         case_warmup: first run every prefill variant once on the smallest input (discarded).
+        vocab_size: see :func:`build_host` (None: the reference tokenizer's).
     Returns:
         dict with ``host``, ``encoder``, ``threads``, ``memory_method``, ``inputs`` and ``rows``: one per (N, op)
         with the raw ``repeats`` [{variant: Sample dict}], ``ratios`` (paired-ratio summaries per variant and
@@ -635,7 +644,7 @@ def run_case(host: str, encoder: str, plan: Dict[str, List[int]], repeats: int, 
         if "unwrapped" not in names:
             names.insert(0, "unwrapped")
     t0 = time.perf_counter()
-    model, tokenizer = build_host(host, encoder, seed=seed)
+    model, tokenizer = build_host(host, encoder, seed=seed, vocab_size=vocab_size)
     model.to(dev)
     log(f"[{host}/{encoder}] built in {time.perf_counter() - t0:.1f} s "
         f"({sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters)")
@@ -679,7 +688,7 @@ def run_case(host: str, encoder: str, plan: Dict[str, List[int]], repeats: int, 
                 f"(floor {row['floor']:.3f}) peak x{_fmt(r_auto.get('peak_bytes'))}")
     timer.remove()
     return {"host": host, "encoder": encoder, "threads": int(threads), "memory_method": memory.method,
-            "device": device, "plan": plan, "variants": variants, "inputs": [inputs[n].describe() for n in points],
+            "device": device, "vocab_size": int(model.config.vocab_size), "plan": plan, "variants": variants, "inputs": [inputs[n].describe() for n in points],
             "rows": rows, "seconds": time.perf_counter() - t0}
 
 
@@ -756,7 +765,9 @@ def evaluate_targets(results: Sequence[Dict[str, Any]], key: str = "cpu") -> Lis
                         add("approx_encoder_le_1.25_cos_ge_0.99", {**where, "variant": v}, s, 1.25,
                             met=s["median"] <= 1.25 and cos is not None and cos >= 0.99, cosine_min=cos)
                 if big and row["n_points"] == 50_000 and auto.get(t_field, {}).get("median") is not None:
-                    add("prefill_spatiallm11_50k_le_1.10", where, auto[t_field], 1.10)
+                    share = float(np.median([r["unwrapped"][e_field] / r["unwrapped"][t_field] for r in row["repeats"]]))
+                    add("prefill_spatiallm11_50k_le_1.10", where, auto[t_field], 1.10, encoder_share=share,
+                        floor_from_encoder_share=1.0 + row["foreground_fraction"] * share)
             if row["op"] == "train_frozen" and auto.get(t_field, {}).get("median") is not None:
                 add("train_frozen_le_1.15", where, auto[t_field], 1.15)
             if big and key == "cpu" and auto.get("peak_bytes", {}).get("median") is not None:
@@ -812,8 +823,8 @@ def plot(results: Sequence[Dict[str, Any]], path: Path, basis: str = "cpu") -> N
                         lo.append(s["median"] - s["q1"]), hi.append(s["q3"] - s["median"])
                     if not xs:
                         continue
-                    ls = {"auto": "-", "separate": "--", "nograd": "-."}.get(v, ":")
-                    marker = op_marker[op] if fld == "peak_bytes" else {"auto": "o", "separate": "s", "nograd": "P"}.get(v, "^v<>"[i % 4])
+                    ls = {"auto": "-", "separate": "--", "nograd": "-.", "codefrozen": "-."}.get(v, ":")
+                    marker = op_marker[op] if fld == "peak_bytes" else {"auto": "o", "separate": "s", "nograd": "P", "codefrozen": "X"}.get(v, "^v<>"[i % 4])
                     label = f"{name} {op if fld == 'peak_bytes' else v}"
                     ax.errorbar(xs, ys, yerr=[lo, hi], ls=ls, marker=marker, color=color, capsize=3, ms=4, label=label)
                 if fld == e:
@@ -852,6 +863,8 @@ class Plan:
     budgets: Dict[str, List[int]]
     separate: Dict[str, bool]
     nograd: Dict[str, bool]
+    codefrozen: bool = False
+    big_vocab: Optional[int] = None
     threads: int = 1
     device: str = "cpu"
     scene_seed: int = DEFAULT_SCENE_SEED
@@ -902,6 +915,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace
                    help="the same, SpatialLM1.1 host")
     p.add_argument("--big-separate", action="store_true", help="also time 'separate' on the SpatialLM1.1 host")
     p.add_argument("--big-nograd", action="store_true", help="also time 'nograd' (train_full) on the SpatialLM1.1 host")
+    p.add_argument("--codefrozen", action="store_true", help="also time 'codefrozen' (train_frozen, both hosts)")
+    p.add_argument("--big-vocab", type=int, default=None, help="vocabulary of the SpatialLM1.1 host's embedding and "
+                   "LM head (Qwen2: 151936; default: the reference tokenizer's 600)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1: on a shared CPU more "
                    "threads than free cores make runs several times slower and noisier)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -911,8 +927,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace
     p.add_argument("--note", default="", help="free text stored in the JSON (e.g. 'CPU shared with another job')")
     p.add_argument("--in-process", action="store_true", help="run the cases in this process (default: one fresh "
                    "worker process per (host, encoder))")
-    p.add_argument("--replot", default=None, metavar="JSON", help="only redraw the PNG and the text summary of a "
-                   "finished run's JSON (written next to it)")
+    p.add_argument("--replot", default=None, metavar="JSON", help="re-evaluate the targets of a finished run's JSON "
+                   "(rewritten in place) and redraw its PNG and text summary next to it; runs nothing")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     p.add_argument("--worker-out", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -945,6 +961,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace
         separate={"tiny": True, "spatiallm1.1": bool(args.big_separate)},
         nograd={"tiny": True, "spatiallm1.1": bool(args.big_nograd)},
         threads=args.threads, device=args.device, scene_seed=args.scene_seed, case_warmup=not args.no_case_warmup,
+        codefrozen=bool(args.codefrozen), big_vocab=args.big_vocab,
     )
     return args, plan
 
@@ -953,8 +970,10 @@ def case_kwargs(plan: Plan, host: str, encoder: str) -> Dict[str, Any]:
     """The keyword arguments of :func:`run_case` for one case of ``plan`` (JSON-serializable)."""
     return dict(host=host, encoder=encoder, plan=plan.case_plan(host, encoder), repeats=plan.repeats[host],
                 warmup=plan.warmup[host],
-                variants=default_variants(host, plan.budgets[host], plan.separate[host], plan.nograd[host]),
-                case_warmup=plan.case_warmup, threads=plan.threads, device=plan.device, scene_seed=plan.scene_seed)
+                variants=default_variants(host, plan.budgets[host], plan.separate[host], plan.nograd[host],
+                                          plan.codefrozen),
+                case_warmup=plan.case_warmup, threads=plan.threads, device=plan.device, scene_seed=plan.scene_seed,
+                vocab_size=plan.big_vocab if host == "spatiallm1.1" else None)
 
 
 def run_worker_subprocess(kwargs: Dict[str, Any]) -> Dict[str, Any]:
@@ -1023,6 +1042,9 @@ def summary_lines(report: Dict[str, Any]) -> List[str]:
         for t in targets:
             extra = f"  cosine {t['cosine_min']:.4f}" if t.get("cosine_min") is not None else ""
             extra += f"  = {t['ratio_to_floor']:.3f} x floor {t['floor']:.3f}" if "floor" in t else ""
+            if "encoder_share" in t:
+                extra += (f"  (encoder share of the unwrapped prefill {t['encoder_share']:.2f}: exact-mode floor "
+                          f"1 + f x share = {t['floor_from_encoder_share']:.3f})")
             lines.append(f"  {'MET ' if t['met'] else 'MISS'} {t['target']:<37} {t['host']}/{t['encoder']} "
                          f"N={t['n_points']} {t['op']} {t.get('variant', '')}: {t['value']:.3f} "
                          f"[IQR {t['iqr'][0]:.3f}-{t['iqr'][1]:.3f}, n={t['n']}] (limit {t['limit']:.3f}){extra}")
@@ -1039,6 +1061,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.replot:
         src = Path(args.replot)
         report = json.loads(src.read_text())
+        report["targets"] = {"cpu": evaluate_targets(report["results"], "cpu"),
+                             "wall": evaluate_targets(report["results"], "wall")}
+        src.write_text(json.dumps(report, indent=1))
         plot(report["results"], src.with_suffix(".png"))
         lines = summary_lines(report)
         src.with_suffix(".txt").write_text("\n".join([report.get("command", ""), report.get("note", ""), *lines]) + "\n")

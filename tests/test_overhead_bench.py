@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,6 +49,26 @@ def test_variant_names_and_configs():
     for bad in ("approx", "approx@0", "approx@x", "fast"):
         with pytest.raises(ValueError, match="variant must be one of"):
             bench.check_variant(bad)
+
+
+def test_variant_switcher_alternates_one_model_with_identical_plugin_weights(host):
+    import spatiallm_rgbb as rgbb
+
+    before = {k: v.clone() for k, v in host.state_dict().items()}
+    switcher = bench.VariantSwitcher(host)
+    switcher.set("auto")
+    first = {k: v.clone() for k, v in rgbb.get_plugin(host).state_dict().items()}
+    for variant in ("separate", "codefrozen", "approx@64", "auto"):
+        switcher.set(variant)
+        plugin = rgbb.get_plugin(host)
+        assert plugin.config.to_dict() == bench.variant_config(variant).to_dict()
+        for k, v in plugin.state_dict().items():
+            assert torch.equal(v, first[k]), (variant, k)
+        assert plugin.code_stem.weight.requires_grad == (variant != "codefrozen")
+    switcher.set("unwrapped")
+    assert not rgbb.is_wrapped(host)
+    after = host.state_dict()
+    assert after.keys() == before.keys() and all(torch.equal(after[k], before[k]) for k in before)
 
 
 def test_make_input_reports_the_foreground_fraction_of_its_rows(tokenizer):

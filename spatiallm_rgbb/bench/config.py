@@ -18,6 +18,8 @@ from .variants import DEFAULT_INTENSITIES, DEFAULT_PERTURB_FRACTION
 # made a little wider and deeper so it learns the layout language within the step budget on 2 CPU cores.
 REAL_LLM = dict(hidden_size=96, intermediate_size=192, num_hidden_layers=3, num_attention_heads=4, num_key_value_heads=2)
 REAL_POINT: Dict[str, Any] = {}
+# Scenes: SceneConfig.tiny() with one or two furniture arrangements per room (shorter answers, cheaper decoding).
+REAL_SCENE: Dict[str, Any] = {"groups_per_room": (1, 2)}
 
 
 @dataclass
@@ -58,10 +60,10 @@ class BenchConfig:
     n_scenes: int = 240
     data_seed: int = 0
     scene_preset: str = "tiny"
-    scene_overrides: Dict[str, Any] = field(default_factory=dict)
+    scene_overrides: Dict[str, Any] = field(default_factory=lambda: dict(REAL_SCENE))
     split: Tuple[float, float, float] = (0.75, 0.05, 0.2)
     max_train_scenes: Optional[int] = None
-    max_test_scenes: Optional[int] = None
+    max_test_scenes: Optional[int] = 24
 
     num_bins: int = 320
     llm_overrides: Dict[str, Any] = field(default_factory=lambda: dict(REAL_LLM))
@@ -69,8 +71,8 @@ class BenchConfig:
     base_rgbb: Dict[str, Any] = field(default_factory=dict)
     naive_width_factor: float = 0.5
 
-    steps: int = 300
-    batch_size: int = 4
+    steps: int = 500
+    batch_size: int = 2
     learning_rate: float = 3e-3
     warmup_steps: int = 20
     weight_decay: float = 0.0
@@ -109,7 +111,9 @@ class BenchConfig:
     @classmethod
     def real(cls, out_dir: str = "rgbb_bench", **changes: Any) -> "BenchConfig":
         """The real run (see ``docs/bench/README.md`` for what it costs on 2 CPU cores)."""
-        return cls(out_dir=out_dir, preset="real", **changes)
+        base = dict(out_dir=out_dir, preset="real", jobs=2, threads=1)
+        base.update(changes)
+        return cls(**base)
 
     @classmethod
     def quick(cls, out_dir: str = "rgbb_bench_quick", **changes: Any) -> "BenchConfig":
