@@ -59,6 +59,9 @@ def aggregate(bench: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
             grouped.setdefault(row_key(task["variant"], cond), []).append((task, entry))
     controls = {c.name: c.label for c in default_controls(bench["config"].get("perturb_fraction", 0.3),
                                                           bench["config"].get("intensities", (0.75, 0.5, 0.25)))}
+    order = {v.name: i for i, v in enumerate(VARIANTS)}
+    grouped = dict(sorted(grouped.items(), key=lambda kv: (order.get(kv[1][0][0]["variant"], len(order)),
+                                                          "@" in kv[0], kv[0])))
     rows: Dict[str, Dict[str, Any]] = {}
     for key, items in grouped.items():
         task0, entry0 = items[0]
@@ -227,11 +230,25 @@ def render_markdown(bench: Mapping[str, Any], rows: Mapping[str, Mapping], check
               "Single-seed rows borrow the std of the `full` row (marked *). With 3 seeds this is a rough screen, "
               "not a significance test.", ""]
     if checks:
-        lines += ["| comparison | metric | diff (a - b) | seed std | verdict |", "|---|---|---|---|---|"]
+        metrics = [m for m in HEADLINE_METRICS if any(c["metric"] == m for c in checks)]
+        lines += ["Cells: difference of means a - b (pooled seed std); **bold** = beyond seed spread.", "",
+                  "| comparison | " + " | ".join(LABELS.get(m, m) for m in metrics) + " |",
+                  "|---|" + "---|" * len(metrics)]
+        by_pair: Dict[Tuple[str, str], Dict[str, Dict[str, Any]]] = {}
         for c in checks:
-            sp = "-" if c["spread"] is None else f"{c['spread']:.3f}{'*' if c['spread_from_full'] else ''}"
-            lines.append(f"| {c['what']} (`{c['a']}` - `{c['b']}`) | {LABELS.get(c['metric'], c['metric'])} | "
-                         f"{c['diff']:+.3f} | {sp} | {c['verdict']} |")
+            by_pair.setdefault((c["a"], c["b"]), {})[c["metric"]] = c
+        for (a, b), cs in by_pair.items():
+            what = next(iter(cs.values()))["what"]
+            cells = []
+            for m in metrics:
+                c = cs.get(m)
+                if c is None:
+                    cells.append("-")
+                    continue
+                sp = "-" if c["spread"] is None else f"{c['spread']:.3f}{'*' if c['spread_from_full'] else ''}"
+                d = f"{c['diff']:+.3f}"
+                cells.append(f"**{d}** ({sp})" if c["verdict"] == "beyond seed spread" else f"{d} ({sp})")
+            lines.append(f"| {what} (`{a}` - `{b}`) | " + " | ".join(cells) + " |")
         lines += [""] + summary_sentences(checks) + [""]
     if plots.get("bars"):
         lines += ["## Plots", ""] + [f"- [{LABELS.get(k, k)}]({p})" for k, p in plots["bars"].items()] + [""]
@@ -249,6 +266,10 @@ def summary_sentences(checks: List[Dict[str, Any]]) -> List[str]:
         by.setdefault((c["a"], c["b"]), []).append(c)
     for (a, b), cs in by.items():
         beyond = [c for c in cs if c["verdict"] == "beyond seed spread"]
+        if all(c["spread"] is None for c in cs):
+            out.append(f"- `{a}` vs `{b}` ({cs[0]['what']}): single seed on both sides, no seed spread to compare "
+                       "with; no conclusion.")
+            continue
         if not beyond:
             out.append(f"- `{a}` vs `{b}` ({cs[0]['what']}): every headline difference is within the seed spread; "
                        "this benchmark does not resolve it.")
@@ -295,8 +316,12 @@ def plot_metric_bars(rows: Mapping[str, Mapping], metric: str, path: Path) -> Op
     ax.set_xticklabels(keys, rotation=45, ha="right", fontsize=8)
     ax.set_ylabel(LABELS.get(metric, metric))
     top = max(m + e for m, e in zip(means, errs))
-    bounded = not metric.startswith("nll_")
-    ax.set_ylim(0, max(1e-3, min(1.05, top * 1.15 + 0.02) if bounded else top * 1.15))
+    if metric.startswith("nll_"):  # losses: zoom on the range the rows span
+        low = min(m - e for m, e in zip(means, errs))
+        pad = max(0.02, 0.15 * (top - low))
+        ax.set_ylim(max(0.0, low - pad), top + pad)
+    else:
+        ax.set_ylim(0, max(1e-3, min(1.05, top * 1.15 + 0.02)))
     ax.set_title(f"{LABELS.get(metric, metric)} (mean ± seed std; grey raw, red inference-only controls)", fontsize=9)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
@@ -306,30 +331,40 @@ def plot_metric_bars(rows: Mapping[str, Mapping], metric: str, path: Path) -> Op
 
 
 def plot_control_curve(rows: Mapping[str, Mapping], path: Path,
-                       metrics: Sequence[str] = ("layout_f1@0.25", "layout_f1@0.5", "box_f1@0.25", "box_f1@0.5")
-                       ) -> Optional[str]:
-    """F1 against code intensity (1.0 = the full model's plain evaluation), raw-input model as dashed reference."""
+                       metrics: Sequence[str] = ("layout_f1@0.25", "layout_f1@0.5", "box_f1@0.25", "box_f1@0.5"),
+                       losses: Sequence[str] = ("nll_wall", "nll_opening", "nll_box")) -> Optional[str]:
+    """Left: F1 against code intensity (1.0 = the full model's plain evaluation); right: the teacher-forced loss
+    per kind of line. The raw-input model is the dashed reference in both."""
     pts = [(1.0, "full")] + [(float(k.rsplit("_", 1)[1]), k) for k in rows if k.startswith("full@intensity_")]
     if "full" not in rows or len(pts) < 2:
         return None
     pts.sort()
+    xs = [x for x, _ in pts]
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    for i, m in enumerate(metrics):
-        ys = [rows[k]["metrics"][m]["mean"] for _, k in pts]
-        es = [rows[k]["metrics"][m]["std"] or 0.0 for _, k in pts]
-        if all(y is None for y in ys):
-            continue
-        ys = [math.nan if y is None else y for y in ys]
-        line = ax.errorbar([x for x, _ in pts], ys, yerr=es, marker="o", capsize=3, label=LABELS[m])
-        if "raw" in rows and rows["raw"]["metrics"][m]["mean"] is not None:
-            ax.axhline(rows["raw"]["metrics"][m]["mean"], ls="--", lw=1, color=line[0].get_color(), alpha=0.6)
-    ax.set_xlabel("code intensity at inference (trained at 1.0)")
-    ax.set_ylabel("F1 (mean ± seed std); dashed: raw-input model")
-    ax.set_xticks([x for x, _ in pts])
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Control strength (no retraining)", fontsize=10)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, names, ylabel in ((axes[0], metrics, "F1 (mean ± seed std)"),
+                              (axes[1], losses, "held-out NLL, nats / token (lower is better)")):
+        tops = [0.05]
+        for m in names:
+            ys = [rows[k]["metrics"][m]["mean"] for _, k in pts]
+            es = [rows[k]["metrics"][m]["std"] or 0.0 for _, k in pts]
+            if all(y is None for y in ys):
+                continue
+            ys = [math.nan if y is None else y for y in ys]
+            line = ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=LABELS[m])
+            tops += [y + e for y, e in zip(ys, es) if not math.isnan(y)]
+            if "raw" in rows and rows["raw"]["metrics"][m]["mean"] is not None:
+                ref = rows["raw"]["metrics"][m]["mean"]
+                ax.axhline(ref, ls="--", lw=1, color=line[0].get_color(), alpha=0.6)
+                tops.append(ref)
+        if names is metrics:
+            ax.set_ylim(0, min(1.05, max(tops) * 1.15))
+        ax.set_xlabel("code intensity at inference (trained at 1.0)")
+        ax.set_ylabel(ylabel)
+        ax.set_xticks(xs)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Control strength, no retraining (dashed: raw-input model)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

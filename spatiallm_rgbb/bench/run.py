@@ -256,16 +256,23 @@ def _progress_callback_class():
             self.path = Path(path)
             self.t0 = time.perf_counter()
 
+        def _write(self, text: str, mode: str) -> None:
+            try:  # progress is a convenience: never let it stop a training run
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                with open(self.path, mode, encoding="utf-8") as fh:
+                    fh.write(text)
+            except OSError:
+                pass
+
         def on_train_begin(self, args, state, control, **kwargs):
             self.t0 = time.perf_counter()
-            self.path.write_text("", encoding="utf-8")
+            self._write("", "w")
             return control
 
         def on_log(self, args, state, control, logs=None, **kwargs):
             if logs and "loss" in logs:
-                with open(self.path, "a", encoding="utf-8") as fh:
-                    fh.write(f"step {state.global_step}/{state.max_steps} loss {float(logs['loss']):.4f} "
-                             f"{time.perf_counter() - self.t0:.0f} s\n")
+                self._write(f"step {state.global_step}/{state.max_steps} loss {float(logs['loss']):.4f} "
+                            f"{time.perf_counter() - self.t0:.0f} s\n", "a")
             return control
 
     return _ProgressFile
@@ -682,6 +689,21 @@ def run_bench(cfg: BenchConfig, log: Log = print, report: bool = True, command: 
     t_start = time.perf_counter()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    marker = out / "RUNNING.txt"
+    marker.write_text(
+        f"A benchmark run is writing this folder (pid {os.getpid()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}"
+        f"{', command: ' + command if command else ''}).\nDo not delete its files while it runs; this note goes "
+        "away when it finishes and results.md is written. Training progress: runs/<variant>/seed<k>/progress.txt\n",
+        encoding="utf-8",
+    )
+    try:
+        return _run_bench(cfg, log, report, command, t_start)
+    finally:
+        marker.unlink(missing_ok=True)
+
+
+def _run_bench(cfg: BenchConfig, log: Log, report: bool, command: Optional[str], t_start: float) -> Dict[str, Any]:
+    out = Path(cfg.out_dir)
     write_json(out / "bench_config.json", cfg.to_dict())
     root = prepare_data(cfg, log)
     prepare_tokenizer(out)
