@@ -152,6 +152,20 @@ def test_aggregate_and_seed_spread_verdicts():
     assert compare(rows, "full", "missing", "layout_f1@0.25") is None
 
 
+def test_code_sensitivity_measures_what_the_controls_change():
+    from spatiallm_rgbb.bench.report import code_sensitivity
+
+    def cond(nll, f1):
+        return {"metrics": {"nll_opening": nll, "layout_f1@0.25": f1}, "control": None,
+                "generation": {"latency_s": 0.5, "prefill_s": 0.1, "new_tokens_mean": 9, "truncated": 0}}
+
+    task = _task("full", 0, 0.5)
+    task["conditions"] = {"base": cond(0.70, 0.50), "perturb": cond(0.75, 0.40), "intensity_0.5": cond(0.71, 0.50)}
+    sens = code_sensitivity(aggregate({"tasks": [task], "config": {}}))
+    assert math.isclose(sens["max_abs_delta_nll"], 0.05) and math.isclose(sens["max_abs_delta_f1"], 0.10)
+    assert code_sensitivity(aggregate({"tasks": [_task("raw", 0, 0.3)], "config": {}})) is None
+
+
 # ---------------------------------------------------------------------------------------------- smoke run
 @pytest.mark.slow
 def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):

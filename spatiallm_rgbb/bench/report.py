@@ -113,6 +113,25 @@ def compare(rows: Mapping[str, Mapping], a: str, b: str, metric: str) -> Optiona
             "n_a": ma["n"], "n_b": mb["n"], "verdict": verdict}
 
 
+def code_sensitivity(rows: Mapping[str, Mapping]) -> Optional[Dict[str, Any]]:
+    """How much the trained ``full`` models react to their code at inference: the largest change of a teacher-forced
+    loss (``nll_*``) and of any F1 between the plain evaluation and each control (per-seed means). Near zero means
+    the models do not use the code."""
+    if "full" not in rows:
+        return None
+    ctrl = [k for k in rows if k.startswith("full@")]
+    if not ctrl:
+        return None
+    nll = [m for m, _ in NLL_METRICS]
+    f1 = [m for m, _ in METRICS if "f1" in m]
+    out: Dict[str, Any] = {"controls": ctrl}
+    for name, keys in (("max_abs_delta_nll", nll), ("max_abs_delta_f1", f1)):
+        deltas = [abs(rows[k]["metrics"][m]["mean"] - rows["full"]["metrics"][m]["mean"]) for k in ctrl for m in keys
+                  if rows[k]["metrics"][m]["mean"] is not None and rows["full"]["metrics"][m]["mean"] is not None]
+        out[name] = max(deltas) if deltas else None
+    return out
+
+
 def honesty(rows: Mapping[str, Mapping]) -> List[Dict[str, Any]]:
     out = []
     for a, b, what in COMPARISONS:
@@ -250,6 +269,14 @@ def render_markdown(bench: Mapping[str, Any], rows: Mapping[str, Mapping], check
                 cells.append(f"**{d}** ({sp})" if c["verdict"] == "beyond seed spread" else f"{d} ({sp})")
             lines.append(f"| {what} (`{a}` - `{b}`) | " + " | ".join(cells) + " |")
         lines += [""] + summary_sentences(checks) + [""]
+    sens = code_sensitivity(rows)
+    if sens and sens["max_abs_delta_nll"] is not None:
+        dn, df = sens["max_abs_delta_nll"], sens["max_abs_delta_f1"]
+        verdict = ("the trained full models barely react to their code: at this scale they did not learn to use the "
+                   "semantic input, so no difference between the code variants can be attributed to semantics"
+                   if dn < 0.005 else "the trained full models do react to their code")
+        lines += [f"- Code sensitivity (inference-only controls on `full`): largest change of a held-out loss "
+                  f"{dn:.2g} nats / token, of an F1 {'-' if df is None else f'{df:.2g}'}; {verdict}.", ""]
     if plots.get("bars"):
         lines += ["## Plots", ""] + [f"- [{LABELS.get(k, k)}]({p})" for k, p in plots["bars"].items()] + [""]
     failed = [t for t in bench["tasks"] if t.get("status") != "ok"]
@@ -393,6 +420,6 @@ def write_report(bench: Mapping[str, Any], out_dir, command: Optional[str] = Non
     md = render_markdown(bench, rows, checks, plots, command)
     (out / "results.md").write_text(md + "\n", encoding="utf-8")
     payload = {k: v for k, v in bench.items() if k != "report"}
-    payload.update({"rows": rows, "honesty": checks, "plots": plots})
+    payload.update({"rows": rows, "honesty": checks, "code_sensitivity": code_sensitivity(rows), "plots": plots})
     write_json(out / "results.json", payload)
     return {"markdown": str(out / "results.md"), "json": str(out / "results.json"), "plots": str(plots_dir)}
