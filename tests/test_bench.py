@@ -175,8 +175,8 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     args = build_parser().parse_args(["bench", "--quick", "--out", str(tmp_path / "x")])
     assert args._run.__module__ == "spatiallm_rgbb.bench.command" and args.quick
 
-    cfg = BenchConfig.quick(str(tmp_path / "bench"), n_scenes=6, split=(0.67, 0.0, 0.33), max_test_scenes=1,
-                            steps=2, batch_size=2, warmup_steps=0, max_new_tokens=8, seeds=(0, 1),
+    cfg = BenchConfig.quick(str(tmp_path / "bench"), n_scenes=6, split=(0.67, 0.0, 0.33), max_test_scenes=2,
+                            pretrain_steps=3, steps=2, batch_size=2, warmup_steps=0, max_new_tokens=8, seeds=(0, 1),
                             variants=("raw", "full", "naive_fusion"), intensities=(0.5,))
     bench = run_bench(cfg, log=lambda s: None)
     assert [t["status"] for t in bench["tasks"]] == ["ok"] * 5  # raw x2, full x2, naive x1
@@ -184,6 +184,26 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     rows = data["rows"]
     assert set(rows) == {"raw", "full", "full@perturb", "full@intensity_0.5", "naive_fusion"}
     assert rows["raw"]["seeds"] == [0, 1] and rows["naive_fusion"]["seeds"] == [0]
+    assert rows["full@perturb"]["seeds"] == [0]  # controls on the first control_seeds (1) seeds only
+
+    # the shared pretrained host: trained once, every variant starts from its weights
+    weights = tmp_path / "bench" / "pretrained" / "sonata" / "model.safetensors"
+    assert data["pretrained"]["sonata"]["train"]["steps"] == 3 and weights.is_file()
+    from safetensors.torch import load_file
+
+    from spatiallm_rgbb.bench.run import build_host, build_variant_model, load_tokenizer
+    from spatiallm_rgbb.bench.variants import get_variants
+
+    saved = load_file(str(weights))
+    tok = load_tokenizer(tmp_path / "bench")
+    full = build_variant_model(get_variants(["full"])[0], tok, cfg, 1)
+    host_state = {k: v for k, v in full.state_dict().items() if not k.startswith("rgbb.")}
+    assert set(host_state) == set(saved) and all(torch.equal(host_state[k], saved[k]) for k in saved)
+    scratch = build_host("sonata", tok, cfg, 1).state_dict()
+    assert any(not torch.equal(scratch[k], saved[k]) for k in saved)  # pretraining changed the weights
+    reading = rows["raw"]["metrics"]["nll_all_other_scene"]["mean"]
+    assert reading is not None and reading > 0
+    assert "Do the models read their point tokens" in (tmp_path / "bench" / "results.md").read_text()
     assert rows["full"]["trainable"] > rows["raw"]["trainable"] and rows["raw"]["plugin_params"] == 0
     assert data["reference"]["gt_quantized"]["layout_f1@0.25"] == pytest.approx(1.0)
     assert rows["full"]["metrics"]["nll_all"]["mean"] > 0
@@ -194,7 +214,7 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     plots = tmp_path / "bench" / "plots"
     assert (plots / "control_strength.png").is_file() and (plots / "layout_f1_at_0.25.png").is_file()
     full_result = tmp_path / "bench" / "runs" / "full" / "seed0" / "result.json"
-    stamp = full_result.stat().st_mtime_ns
+    stamp, weights_stamp = full_result.stat().st_mtime_ns, weights.stat().st_mtime_ns
     again = run_bench(cfg, log=lambda s: None)  # finished tasks are reused, nothing retrained
-    assert full_result.stat().st_mtime_ns == stamp
+    assert full_result.stat().st_mtime_ns == stamp and weights.stat().st_mtime_ns == weights_stamp
     assert again["tasks"][0]["train"] == bench["tasks"][0]["train"]

@@ -41,6 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variants", nargs="+", default=None, choices=[v.name for v in VARIANTS], metavar="NAME",
                    help=f"variants to run (default all): {' '.join(v.name for v in VARIANTS)}")
     p.add_argument("--steps", type=int, default=None, help="training steps per variant")
+    p.add_argument("--pretrain-steps", type=int, default=None,
+                   help="raw-input pretraining steps of the shared host per encoder (0: variants train from scratch)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--num-bins", type=int, default=None, help="host num_bins (grid and layout bins: 32 m / num_bins)")
     p.add_argument("--max-test-scenes", type=int, default=None)
@@ -55,7 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
     """The :class:`BenchConfig` the arguments describe (preset, then the given overrides)."""
     changes = {}
-    for arg, name in (("data", "data_dir"), ("scenes", "n_scenes"), ("steps", "steps"), ("batch_size", "batch_size"),
+    for arg, name in (("data", "data_dir"), ("scenes", "n_scenes"), ("steps", "steps"), ("pretrain_steps", "pretrain_steps"),
+                      ("batch_size", "batch_size"),
                       ("num_bins", "num_bins"), ("max_test_scenes", "max_test_scenes"),
                       ("max_new_tokens", "max_new_tokens"), ("jobs", "jobs"), ("threads", "threads")):
         value = getattr(args, arg, None)

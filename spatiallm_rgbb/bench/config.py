@@ -40,12 +40,20 @@ class BenchConfig:
         base_rgbb: :class:`~spatiallm_rgbb.RGBBConfig` overrides shared by *every* wrapped variant (default none:
             the package defaults).
         naive_width_factor: width of the naive-fusion semantic encoder relative to the host encoder.
+    Pretraining (the stand-in for a released SpatialLM checkpoint; shared by every variant):
+        pretrain_steps: steps of raw-input training of the host, once per encoder (Sonata-like, Utonia-like), before
+            any variant; every variant of that encoder starts from those weights, as the paper's variants all start
+            from one SpatialLM checkpoint. 0: every variant trains its host from random weights.
+        pretrain_learning_rate: its peak learning rate (cosine schedule, ``warmup_steps``, AdamW, ``batch_size``).
+        pretrain_seed: its seed (host init and data order).
     Training (stock ``transformers.Trainer``, identical for every variant):
         steps, batch_size, learning_rate, warmup_steps, weight_decay, max_grad_norm; cosine schedule, AdamW.
-        seeds: model seeds (init + data order); ``multi_seed`` variants use all of them, the others the first.
+        seeds: model seeds (plugin init, the host init without pretraining, data order); ``multi_seed`` variants
+            use all of them, the others the first.
     Inference / controls:
         max_new_tokens: greedy decoding budget per scene (None: longest train/test answer + 25 %, + 16).
         run_controls: decode the controls' conditions on the variants that have them.
+        control_seeds: how many of the benchmark seeds (the first ones) of those variants get the controls.
         perturb_fraction: share of points re-coloured by the colour-perturbation control.
         intensities: the intensity sweep (1.0 is the plain evaluation and is not repeated).
     Execution:
@@ -71,6 +79,10 @@ class BenchConfig:
     base_rgbb: Dict[str, Any] = field(default_factory=dict)
     naive_width_factor: float = 0.5
 
+    pretrain_steps: int = 0
+    pretrain_learning_rate: float = 3e-3
+    pretrain_seed: int = 0
+
     steps: int = 500
     batch_size: int = 2
     learning_rate: float = 3e-3
@@ -81,6 +93,7 @@ class BenchConfig:
 
     max_new_tokens: Optional[int] = None
     run_controls: bool = True
+    control_seeds: int = 1
     perturb_fraction: float = DEFAULT_PERTURB_FRACTION
     intensities: Tuple[float, ...] = DEFAULT_INTENSITIES
 
@@ -92,7 +105,11 @@ class BenchConfig:
     def __post_init__(self) -> None:
         if self.scene_preset not in ("tiny", "default"):
             raise ValueError(f"scene_preset must be 'tiny' or 'default', got {self.scene_preset!r}")
-        for name in ("n_scenes", "num_bins", "steps", "batch_size", "jobs", "threads"):
+        if int(self.pretrain_steps) < 0:
+            raise ValueError(f"BenchConfig.pretrain_steps must be >= 0, got {self.pretrain_steps!r}")
+        if not self.pretrain_learning_rate > 0:
+            raise ValueError(f"BenchConfig.pretrain_learning_rate must be > 0, got {self.pretrain_learning_rate}")
+        for name in ("n_scenes", "num_bins", "steps", "batch_size", "jobs", "threads", "control_seeds"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"BenchConfig.{name} must be a positive integer, got {getattr(self, name)!r}")
         if not self.seeds:
@@ -121,7 +138,7 @@ class BenchConfig:
         Its numbers only show that the pipeline runs end to end; they do not measure the method."""
         base = dict(
             out_dir=out_dir, preset="quick", n_scenes=40, split=(0.8, 0.0, 0.2), max_test_scenes=4,
-            llm_overrides={}, steps=30, batch_size=2, warmup_steps=3, seeds=(0,), max_new_tokens=160,
+            llm_overrides={}, pretrain_steps=10, steps=30, batch_size=2, warmup_steps=3, seeds=(0,), max_new_tokens=160,
             jobs=1, threads=1,
         )
         base.update(changes)
@@ -130,6 +147,17 @@ class BenchConfig:
     # ------------------------------------------------------------------------------------------ helpers
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)
+
+    PRETRAIN_FIELDS = (
+        "data_dir", "n_scenes", "data_seed", "scene_preset", "scene_overrides", "split", "max_train_scenes", "num_bins",
+        "llm_overrides", "point_overrides", "batch_size", "warmup_steps", "weight_decay", "max_grad_norm",
+        "pretrain_steps", "pretrain_learning_rate", "pretrain_seed",
+    )
+
+    def pretrain_fingerprint(self) -> str:
+        """A hash of what changes the pretrained host (data, host size, the pretraining schedule)."""
+        d = {k: v for k, v in self.to_dict().items() if k in self.PRETRAIN_FIELDS}
+        return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
     def fingerprint(self) -> str:
         """A hash of everything that changes a task's result (not out_dir, variants, jobs, threads)."""

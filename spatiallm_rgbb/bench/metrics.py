@@ -47,6 +47,14 @@ NLL_METRICS: Tuple[Tuple[str, str], ...] = (
     ("nll_box", "NLL box lines"),
     ("nll_all", "NLL all"),
 )
+# the same held-out loss with another test scene's point cloud in place of the scene's own (OtherScenePoints):
+# the gap to the real pairing is how much a model's answer depends on its point tokens at all
+READING_METRICS: Tuple[Tuple[str, str], ...] = (
+    ("nll_wall_other_scene", "NLL wall, other scene's points"),
+    ("nll_opening_other_scene", "NLL door/window, other scene's points"),
+    ("nll_box_other_scene", "NLL box, other scene's points"),
+    ("nll_all_other_scene", "NLL all, other scene's points"),
+)
 # metrics where lower is better
 LOWER_IS_BETTER = frozenset({"layout_miss@0.25", "opening_miss@0.25", "box_miss@0.25", "nll_wall", "nll_opening",
                              "nll_box", "nll_all"})

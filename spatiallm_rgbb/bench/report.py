@@ -15,10 +15,10 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .metrics import HEADLINE_METRICS, LOWER_IS_BETTER, METRICS, NLL_METRICS, SLICE_METRICS
+from .metrics import HEADLINE_METRICS, LOWER_IS_BETTER, METRICS, NLL_METRICS, READING_METRICS, SLICE_METRICS
 from .variants import VARIANTS, default_controls
 
-ALL_METRICS = METRICS + SLICE_METRICS + NLL_METRICS + (("valid_line_rate", "Valid lines"),)
+ALL_METRICS = METRICS + SLICE_METRICS + NLL_METRICS + READING_METRICS + (("valid_line_rate", "Valid lines"),)
 LABELS = dict(ALL_METRICS)
 VARIANT_LABELS = {v.name: v.label for v in VARIANTS}
 COMPARISONS: Tuple[Tuple[str, str, str], ...] = (
@@ -192,7 +192,11 @@ def render_markdown(bench: Mapping[str, Any], rows: Mapping[str, Mapping], check
         f"{bench['num_train_scenes']} train / {bench['num_test_scenes']} test scenes; oracle RGBB from the per-point "
         f"labels. Host: reference tiny host (Qwen2 decoder + Sonata-like encoder), LLM overrides "
         f"`{cfg['llm_overrides']}`, num_bins {cfg['num_bins']} (grid and layout bins {32 / cfg['num_bins']:.3f} m). "
-        f"Training: stock `transformers.Trainer`, {cfg['steps']} steps x batch {cfg['batch_size']}, AdamW lr "
+        + (f"Pretraining (stand-in for a released checkpoint): the raw-input host of each encoder trained "
+           f"{cfg['pretrain_steps']} steps (lr {cfg['pretrain_learning_rate']:g}, seed {cfg['pretrain_seed']}) once; every "
+           "variant of that encoder starts from it and then trains as below. "
+           if cfg.get("pretrain_steps") else "No pretraining: every variant trains its host from random weights. ")
+        + f"Training: stock `transformers.Trainer`, {cfg['steps']} steps x batch {cfg['batch_size']}, AdamW lr "
         f"{cfg['learning_rate']:g} cosine, warmup {cfg['warmup_steps']}, identical for every variant; seeds "
         f"{list(cfg['seeds'])} (multi-seed rows) / {cfg['seeds'][0]} (single-seed rows). Decoding: greedy, one scene "
         f"per `generate` call. Plugin config: package defaults `RGBBConfig()` plus `{cfg['base_rgbb'] or {}}` for every "
@@ -228,6 +232,7 @@ def render_markdown(bench: Mapping[str, Any], rows: Mapping[str, Mapping], check
               "line: low-variance evidence of whether an input makes the right layout more likely, also where greedy "
               "decoding does not yet reach the IoU thresholds. Not a paper metric.", ""]
     lines += _table(rows, [k for k in order if k in rows], NLL_METRICS) + [""]
+    lines += reading_section(bench, rows, [k for k in order if k in rows and "@" not in k])
     lines += ["## Backbone swap (Utonia-like encoder, installed with `swap_backbone` before training)", ""]
     lines += _table(rows, ["raw", "full", "utonia_raw", "utonia_full"], METRICS[6:] + NLL_METRICS[1:3]) + [""]
     lines += ["## Efficiency", "",
@@ -283,6 +288,40 @@ def render_markdown(bench: Mapping[str, Any], rows: Mapping[str, Mapping], check
     if failed:
         lines += ["## Failed tasks", ""] + [f"- {t['variant']} seed {t['seed']}: {t.get('error')}" for t in failed] + [""]
     return "\n".join(lines)
+
+
+def reading_section(bench: Mapping[str, Any], rows: Mapping[str, Mapping], keys: Sequence[str]) -> List[str]:
+    """Do the models read their point tokens? The held-out loss with each scene's own points against the loss
+    with another test scene's points (same prompt and answer). A gap near zero means the answers come from the
+    language prior alone, and no input variant can then make a difference."""
+    lines = ["## Do the models read their point tokens? (diagnostic)", "",
+             "Held-out loss (nats / token) with each test scene's own point cloud, and with the next test scene's "
+             "point cloud in its place (same prompt and answer). Gap = other - own: how much the answers depend on "
+             "the points at all; near zero means the model answers from the language prior.", "",
+             "| Model | seeds | NLL all, own points | other scene's points | gap all | gap wall | gap door/window | gap box |",
+             "|---|---|---|---|---|---|---|---|"]
+    for backbone, res in (bench.get("pretrained") or {}).items():
+        if res.get("status") != "ok":
+            continue
+        own, other = res["held_out"], res["held_out_other_scene_points"]
+        gaps = [None if own.get(k) is None or other.get(k) is None else other[k] - own[k]
+                for k in ("nll_all", "nll_wall", "nll_opening", "nll_box")]
+        lines.append(f"| pretrained {backbone} host ({res['train']['steps']} raw steps) | 1 | {_f(own['nll_all'])} | "
+                     f"{_f(other['nll_all'])} | " + " | ".join("-" if g is None else f"{g:+.4f}" for g in gaps) + " |")
+    for k in keys:
+        r = rows[k]
+        m = r["metrics"]
+        if m.get("nll_all_other_scene", {}).get("mean") is None:
+            continue
+        gaps = []
+        for kind in ("all", "wall", "opening", "box"):
+            own = [v for v in m[f"nll_{kind}"]["values"]]
+            other = [v for v in m[f"nll_{kind}_other_scene"]["values"]]
+            gaps.append(None if not own or len(own) != len(other) else float(np.mean(np.subtract(other, own))))
+        lines.append(f"| {r['label']} | {len(r['seeds'])} | {_f(m['nll_all']['mean'])} | "
+                     f"{_f(m['nll_all_other_scene']['mean'])} | "
+                     + " | ".join("-" if g is None else f"{g:+.4f}" for g in gaps) + " |")
+    return lines + [""]
 
 
 def summary_sentences(checks: List[Dict[str, Any]]) -> List[str]:

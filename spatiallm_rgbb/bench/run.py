@@ -16,6 +16,7 @@ Data flow per scene (as SpatialLM): PLY + per-point labels -> :class:`~spatiallm
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -209,9 +210,9 @@ def _utonia_kwargs(point_config: Dict[str, Any]) -> Dict[str, Any]:
     return {k: v for k, v in point_config.items() if k in allowed}
 
 
-def build_variant_model(variant: Variant, tokenizer, cfg: BenchConfig, seed: int):
-    """The host of ``variant`` with seeded random weights (identical host weights for one seed across variants),
-    its encoder swapped / plugin wrapped / naive fusion attached. Returns the model in train mode."""
+def build_host(backbone: str, tokenizer, cfg: BenchConfig, seed: int):
+    """The reference host with seeded random weights (identical host weights for one seed across variants) and
+    the Utonia-like encoder installed when ``backbone == "utonia"``."""
     import torch
 
     import spatiallm_rgbb
@@ -221,7 +222,7 @@ def build_variant_model(variant: Variant, tokenizer, cfg: BenchConfig, seed: int
     point_overrides = {"num_bins": int(cfg.num_bins), **cfg.point_overrides}
     model, _ = build_reference_host("tiny", tokenizer=tokenizer, seed=seed, point_overrides=point_overrides,
                                     llm_overrides=cfg.llm_overrides)
-    if variant.backbone == "utonia":
+    if backbone == "utonia":
         from ..models.utonia_like import utonia_like_tiny
 
         torch.manual_seed(seed + 100_003)
@@ -229,6 +230,20 @@ def build_variant_model(variant: Variant, tokenizer, cfg: BenchConfig, seed: int
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             spatiallm_rgbb.swap_backbone(model, "utonia", module=encoder)
+    return model
+
+
+def build_variant_model(variant: Variant, tokenizer, cfg: BenchConfig, seed: int):
+    """The host of ``variant``: seeded random weights, or the pretrained host of its encoder when
+    ``cfg.pretrain_steps > 0`` (:func:`pretrain_host` must have run); then wrapped / naive fusion attached
+    (seeded). Returns the model in train mode."""
+    import torch
+
+    import spatiallm_rgbb
+
+    model = build_host(variant.backbone, tokenizer, cfg, seed)
+    if cfg.pretrain_steps > 0:
+        load_pretrained(model, cfg, variant.backbone)
     torch.manual_seed(seed + 200_003)
     if variant.fusion == "point":
         base = spatiallm_rgbb.RGBBConfig.from_dict({**spatiallm_rgbb.RGBBConfig().to_dict(), **cfg.base_rgbb})
@@ -239,6 +254,121 @@ def build_variant_model(variant: Variant, tokenizer, cfg: BenchConfig, seed: int
         attach_naive_fusion(model, width_factor=cfg.naive_width_factor)
     model.train()
     return model
+
+
+# ============================================================================================== pretraining
+PRETRAIN_WEIGHTS = "model.safetensors"
+PRETRAIN_RESULT = "pretrain.json"
+
+
+def pretrain_dir(cfg: BenchConfig, backbone: str) -> Path:
+    return Path(cfg.out_dir) / "pretrained" / backbone
+
+
+def needed_backbones(cfg: BenchConfig) -> List[str]:
+    """The encoders the planned variants use (each gets one pretrained host)."""
+    return sorted({v.backbone for v in get_variants(cfg.variants)})
+
+
+def load_pretrain_result(cfg: BenchConfig, backbone: str) -> Optional[Dict[str, Any]]:
+    """The finished pretraining of ``backbone`` for this config (fingerprint match and weights present), or None."""
+    d = pretrain_dir(cfg, backbone)
+    if not (d / PRETRAIN_RESULT).is_file() or not (d / PRETRAIN_WEIGHTS).is_file():
+        return None
+    data = json.loads((d / PRETRAIN_RESULT).read_text())
+    return data if data.get("pretrain_fingerprint") == cfg.pretrain_fingerprint() else None
+
+
+def load_pretrained(model, cfg: BenchConfig, backbone: str) -> None:
+    """Load the pretrained host weights of ``backbone`` into ``model`` (every key, strictly).
+
+    Raises:
+        FileNotFoundError: no finished pretraining for this config.
+    """
+    from safetensors.torch import load_file
+
+    if load_pretrain_result(cfg, backbone) is None:
+        raise FileNotFoundError(
+            f"no pretrained {backbone} host for this config under {pretrain_dir(cfg, backbone)} (pretrain fingerprint "
+            f"{cfg.pretrain_fingerprint()}); run_bench pretrains it first"
+        )
+    state = load_file(str(pretrain_dir(cfg, backbone) / PRETRAIN_WEIGHTS))
+    model.load_state_dict(state, strict=True)
+
+
+def pretrain_host(cfg: BenchConfig, backbone: str, log: Log = print) -> Dict[str, Any]:
+    """Train the raw-input host of ``backbone`` for ``cfg.pretrain_steps`` and save its weights (safetensors) and
+    ``pretrain.json`` (loss history, time, held-out loss) under ``pretrained/<backbone>/``.
+
+    The stand-in for a released checkpoint: every variant of this encoder starts from these weights.
+    """
+    import torch
+    from safetensors.torch import save_file
+
+    torch.set_num_threads(int(cfg.threads))
+    out = pretrain_dir(cfg, backbone)
+    out.mkdir(parents=True, exist_ok=True)
+    raw = get_variants(["raw" if backbone == "sonata" else "utonia_raw"])[0]
+    root = data_dir_of(cfg)
+    tokenizer = load_tokenizer(Path(cfg.out_dir))
+    train_recs = split_records(root, "train", cfg.max_train_scenes)
+    test_recs = split_records(root, "test", cfg.max_test_scenes)
+    train_ds = make_dataset(raw, train_recs, tokenizer, cfg, "train")
+    test_ds = make_dataset(raw, test_recs, tokenizer, cfg, "test")
+    model = build_host(backbone, tokenizer, cfg, cfg.pretrain_seed)
+    model.train()
+    schedule = dataclasses.replace(cfg, steps=cfg.pretrain_steps, learning_rate=cfg.pretrain_learning_rate)
+    collator = BenchCollator(tokenizer.pad_token_id, keep_code=False)
+    log(f"[pretrain {backbone}] training the raw host {cfg.pretrain_steps} steps")
+    train = train_model(model, train_ds, collator, schedule, cfg.pretrain_seed, out)
+    nll = teacher_forced_nll(model, test_ds, test_recs, tokenizer, cfg, keep_code=False)
+    nll_other = other_scene_nll(model, test_ds, test_recs, tokenizer, cfg, keep_code=False)
+    state = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
+    save_file(state, str(out / PRETRAIN_WEIGHTS))
+    result = {"status": "ok", "backbone": backbone, "pretrain_fingerprint": cfg.pretrain_fingerprint(),
+              "train": train, "held_out": nll, "held_out_other_scene_points": nll_other}
+    write_json(out / PRETRAIN_RESULT, result)
+    log(f"[pretrain {backbone}] done in {train['train_time_s']:.0f} s; held-out loss {_fmt(nll['nll_all'])} "
+        f"(another scene's points: {_fmt(nll_other['nll_all'])})")
+    return result
+
+
+class OtherScenePoints:
+    """A dataset view that pairs scene i's prompt and answer with scene i+1's point cloud: the held-out loss on
+    it, against the real pairing, shows how much a model reads its point tokens (equal: not at all)."""
+
+    def __init__(self, dataset) -> None:
+        if len(dataset) < 2:
+            raise ValueError(f"OtherScenePoints needs at least 2 scenes, got {len(dataset)}")
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> Dict[str, Any]:
+        sample = dict(self.dataset[index])
+        sample["point_clouds"] = self.dataset[(index + 1) % len(self.dataset)]["point_clouds"]
+        return sample
+
+
+def other_scene_nll(model, dataset, records: list, tokenizer, cfg: BenchConfig, keep_code: bool) -> Dict[str, Any]:
+    """:func:`teacher_forced_nll` on :class:`OtherScenePoints` (every value None with fewer than 2 scenes)."""
+    if len(dataset) < 2:
+        return {f"nll_{k}": None for k in ("wall", "opening", "box", "all")}
+    return teacher_forced_nll(model, OtherScenePoints(dataset), records, tokenizer, cfg, keep_code)
+
+
+def _pretrain_worker(payload: Tuple[Dict[str, Any], str]) -> Dict[str, Any]:
+    cfg_dict, backbone = payload
+    cfg = BenchConfig.from_dict(cfg_dict)
+    try:
+        return pretrain_host(cfg, backbone)
+    except Exception as exc:
+        err = {"status": "error", "backbone": backbone, "error": f"{type(exc).__name__}: {exc}",
+               "traceback": traceback.format_exc()}
+        write_json(pretrain_dir(cfg, backbone) / "error.json", err)
+        print(f"[pretrain {backbone}] FAILED: {err['error']}", flush=True)
+        return err
 
 
 def trainable_parameters(model) -> int:
@@ -583,7 +713,7 @@ def run_task(cfg: BenchConfig, task: Task, log: Log = print) -> Dict[str, Any]:
 
     conditions: Dict[str, Any] = {}
     cond_list: List[Tuple[str, Optional[Control]]] = [("base", None)]
-    if variant.controls and cfg.run_controls:
+    if variant.controls and cfg.run_controls and task.seed in cfg.seeds[: cfg.control_seeds]:
         cond_list += [(c.name, c) for c in default_controls(cfg.perturb_fraction, cfg.intensities)]
     for name, control in cond_list:
         ds = test_ds if control is None else make_dataset(variant, test_recs, tokenizer, cfg, "test", control)
@@ -593,6 +723,9 @@ def run_task(cfg: BenchConfig, task: Task, log: Log = print) -> Dict[str, Any]:
         summary, full = evaluate_predictions(meta_csv, gt_dir, cdir / "pred")
         summary["valid_line_rate"] = gen["valid_line_rate"]
         summary.update(teacher_forced_nll(model, ds, test_recs, tokenizer, cfg, variant.uses_code))
+        if control is None:  # how much the model reads its point tokens at all (see OtherScenePoints)
+            other = other_scene_nll(model, ds, test_recs, tokenizer, cfg, variant.uses_code)
+            summary.update({f"{k}_other_scene": v for k, v in other.items()})
         write_json(cdir / "eval.json", full)
         conditions[name] = {"metrics": summary, "generation": gen,
                             "control": None if control is None else {"kind": control.kind, "value": control.value,
@@ -713,6 +846,30 @@ def _run_bench(cfg: BenchConfig, log: Log, report: bool, command: Optional[str],
     reference = {"gt_quantized": quantization_ceiling(cfg, root, test_recs, meta_csv)}
     log(f"data: {len(train_recs)} train / {len(test_recs)} test scenes in {root}; num_bins {cfg.num_bins}")
 
+    pretrained: Dict[str, Any] = {}
+    if cfg.pretrain_steps > 0:
+        pending = []
+        for backbone in needed_backbones(cfg):
+            done = load_pretrain_result(cfg, backbone)
+            if done is not None:
+                pretrained[backbone] = done
+                log(f"[pretrain {backbone}] reusing {pretrain_dir(cfg, backbone)}")
+            else:
+                pending.append(backbone)
+        payloads = [(cfg.to_dict(), b) for b in pending]
+        if cfg.jobs > 1 and len(pending) > 1:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(processes=min(cfg.jobs, len(pending)), maxtasksperchild=1) as pool:
+                for b, res in zip(pending, pool.imap(_pretrain_worker, payloads)):
+                    pretrained[b] = res
+        else:
+            for b, p in zip(pending, payloads):
+                pretrained[b] = _pretrain_worker(p)
+        failed = [b for b, r in pretrained.items() if r.get("status") != "ok"]
+        if failed:
+            raise RuntimeError(f"pretraining failed for {failed}; see {Path(cfg.out_dir) / 'pretrained'}/<backbone>/error.json")
+
     tasks = plan_tasks(cfg)
     results: Dict[Task, Dict[str, Any]] = {}
     todo = []
@@ -742,6 +899,7 @@ def _run_bench(cfg: BenchConfig, log: Log, report: bool, command: Optional[str],
         "machine": machine_info(),
         "tasks": [results[t] for t in tasks],
         "reference": reference,
+        "pretrained": pretrained,
         "num_train_scenes": len(train_recs),
         "num_test_scenes": len(test_recs),
         "wall_time_s": time.perf_counter() - t_start,
@@ -779,6 +937,8 @@ def rebuild_report(cfg: BenchConfig, command: Optional[str] = None) -> Dict[str,
         "machine": previous.get("machine") or machine_info(),
         "tasks": tasks,
         "reference": {"gt_quantized": quantization_ceiling(cfg, root, test_recs, meta_csv)},
+        "pretrained": {b: r for b in needed_backbones(cfg) if (r := load_pretrain_result(cfg, b)) is not None}
+        if cfg.pretrain_steps > 0 else {},
         "num_train_scenes": len(split_records(root, "train", cfg.max_train_scenes)),
         "num_test_scenes": len(test_recs),
         "wall_time_s": float(previous.get("wall_time_s") or 0.0),
