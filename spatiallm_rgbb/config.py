@@ -37,6 +37,11 @@ class RGBBConfig:
         prototype_point_budget: opt-in approximate prototypes: at most this many points per group and scene
             enter the filtered passes (a seeded random choice); ``None`` (default) is exact.
         prototype_seed: seed of that choice.
+        train_code_stem: whether the stem's 3 code columns train. ``False`` keeps them fixed (zero for a new
+            adapter, the saved values for a loaded one): the code then acts only through the class-filtered passes
+            and the routed shift, and with a frozen encoder nothing back-propagates into the encoder at all (the
+            cheapest training recipe: no backward through the point tower). ``True`` (default) is the paper's
+            method; with a frozen encoder its backward still runs through the encoder to reach those columns.
     """
 
     alpha: float = 0.1
@@ -56,6 +61,7 @@ class RGBBConfig:
     prototype_grad: str = "auto"
     prototype_point_budget: Any = None
     prototype_seed: int = 0
+    train_code_stem: bool = True
     extra: Dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -72,6 +78,8 @@ class RGBBConfig:
             raise ValueError(f"prototype_grad must be 'auto', 'always' or 'never', got {self.prototype_grad!r}")
         if self.prototype_point_budget is not None and int(self.prototype_point_budget) < 1:
             raise ValueError(f"prototype_point_budget must be a positive integer or None, got {self.prototype_point_budget}")
+        if not isinstance(self.train_code_stem, bool):
+            raise ValueError(f"train_code_stem must be True or False, got {self.train_code_stem!r}")
         for name in ("delta_hidden", "router_hidden", "aux_hidden"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")

@@ -55,6 +55,13 @@ class RGBBAdapterModule(nn.Module):
         self.runtime = RGBBRuntime()
         self.handles: List[Any] = []
 
+    def set_trainable(self, enabled: bool = True) -> None:
+        """``requires_grad = enabled`` on every plugin parameter, except the stem's code columns when the config
+        says ``train_code_stem=False`` (they stay frozen)."""
+        for p in self.parameters():
+            p.requires_grad_(bool(enabled))
+        self.code_stem.weight.requires_grad_(bool(enabled) and bool(self.config.train_code_stem))
+
     def _apply(self, fn, *args, **kwargs):
         """Follow every conversion except a change of floating dtype: the plugin stays float32.
 

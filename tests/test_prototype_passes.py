@@ -103,3 +103,35 @@ def test_approximate_mode_caps_points_and_stays_close_to_exact():
     assert (cosine > 0.9).all(), cosine
     with pytest.raises(ValueError, match="prototype_point_budget"):
         rgbb.RGBBConfig(prototype_point_budget=0)
+
+
+def test_frozen_code_stem_with_frozen_encoder_keeps_the_backward_out_of_the_encoder():
+    """train_code_stem=False: the code acts through the shift only; with a frozen encoder no gradient reaches
+    the encoder's stem (no backward through the point tower), while the shift still learns."""
+    from spatiallm_rgbb.train import apply_freezing
+
+    s = make_scene(600, seed=25)
+    rows = append_groups(s["rows"], s["groups"])
+    reached = {}
+    for train_code_stem in (True, False):
+        torch.manual_seed(0)
+        host = Host(sonata_like_tiny())
+        rgbb.wrap(host, rgbb.RGBBConfig(train_code_stem=train_code_stem))
+        plugin = rgbb.get_plugin(host)
+        host.point_backbone.requires_grad_(False)
+        assert plugin.code_stem.weight.requires_grad is train_code_stem
+        calls = []
+        host.point_backbone.embedding.stem.linear.register_full_backward_hook(lambda m, gi, go: calls.append(1))
+        out = host.point_backbone(_input(rows))
+        host.point_proj(out).square().sum().backward()
+        reached[train_code_stem] = len(calls)
+        assert (plugin.code_stem.weight.grad is not None) is train_code_stem
+        assert all(p.grad is not None for p in plugin.shift.deltas.parameters())
+        # the recipes and the LoRA helper honour the flag
+        apply_freezing(host, "freeze_point_tower")
+        assert plugin.code_stem.weight.requires_grad is train_code_stem
+        assert all(p.requires_grad for p in plugin.shift.parameters())
+        rgbb.unwrap(host)
+    assert reached[True] >= 1 and reached[False] == 0
+    with pytest.raises(ValueError, match="train_code_stem"):
+        rgbb.RGBBConfig(train_code_stem="yes")

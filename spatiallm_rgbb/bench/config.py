@@ -20,6 +20,14 @@ REAL_LLM = dict(hidden_size=96, intermediate_size=192, num_hidden_layers=3, num_
 REAL_POINT: Dict[str, Any] = {}
 # Scenes: SceneConfig.tiny() with one or two furniture arrangements per room (shorter answers, cheaper decoding).
 REAL_SCENE: Dict[str, Any] = {"groups_per_room": (1, 2)}
+# Schedule: the raw host of each encoder pretrained once (2000 steps at 3e-3), then every variant fine-tuned from it
+# (400 steps at 1e-3), as the paper's variants all start from one SpatialLM checkpoint. Sizing (single seed, raw,
+# 24 held-out scenes): 500 steps from scratch leave the held-out loss equal with another scene's points in place
+# of the scene's own (0.680 vs 0.681 nats/token: the model answers from the language prior); 2000 steps reach
+# 0.490 vs 0.498.
+REAL_PRETRAIN_STEPS = 2000
+REAL_STEPS = 400
+REAL_LEARNING_RATE = 1e-3
 
 
 @dataclass
@@ -128,7 +136,8 @@ class BenchConfig:
     @classmethod
     def real(cls, out_dir: str = "rgbb_bench", **changes: Any) -> "BenchConfig":
         """The real run (see ``docs/bench/README.md`` for what it costs on 2 CPU cores)."""
-        base = dict(out_dir=out_dir, preset="real", jobs=2, threads=1)
+        base = dict(out_dir=out_dir, preset="real", jobs=2, threads=1, pretrain_steps=REAL_PRETRAIN_STEPS,
+                    steps=REAL_STEPS, learning_rate=REAL_LEARNING_RATE)
         base.update(changes)
         return cls(**base)
 
