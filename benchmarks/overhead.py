@@ -11,16 +11,19 @@ Measured per run:
   on a shared machine when torch runs one thread);
 - ``encoder_wall_s`` / ``encoder_cpu_s``: the outermost point-backbone call (input hook, encoder, the class-filtered
   passes and the shift) timed by hooks around the backbone;
-- ``peak_delta_bytes``: peak memory above the pre-run level (CPU: the resident-set high-water mark, reset through
-  ``/proc/self/clear_refs`` right before each run, after ``gc.collect`` and glibc ``malloc_trim(0)`` so memory freed
-  by earlier runs is not resident any more; CUDA: ``torch.cuda.max_memory_allocated``), and ``peak_bytes`` = model
-  state (weights and buffers) + that delta on CPU, i.e. what ``max_memory_allocated`` reports on a GPU.
+- ``peak_delta_bytes``: peak memory above the pre-run level. CPU: the peak of live C-heap bytes, counted by a small
+  malloc interposer compiled and preloaded into the worker processes (:data:`MALLOC_SHIM_SOURCE`; torch's CPU
+  allocator goes through ``posix_memalign``), the analogue of ``torch.cuda.max_memory_allocated``; where it is not
+  available, the resident set. ``rss_peak_delta_bytes``: the resident-set high-water mark above the pre-run level
+  (reset through ``/proc/self/clear_refs`` after ``gc.collect`` and glibc ``malloc_trim(0)``), which also counts
+  freed-but-cached heap and fragmentation. CUDA: ``max_memory_allocated``. ``peak_bytes`` = model state (weights
+  and buffers) + ``peak_delta_bytes``.
 
 Operations: ``prefill`` (no-grad full host forward with the point cloud, as the first step of ``generate``),
 ``train_frozen`` / ``train_full`` (one forward + backward with labels; point encoder frozen / trained, the LLM and
 projector trained in both). Variants: ``unwrapped``; ``auto`` (the exact default); ``separate`` (one encoder call
-per group); ``nograd`` (``prototype_grad="never"``); ``approx@B`` (``prototype_point_budget=B``), whose
-prototypes are compared to the exact ones by cosine. Each (host, encoder) runs in a fresh worker process.
+per group); ``nograd`` (``prototype_grad="never"``); ``codefrozen`` (the stem's code columns frozen);
+``approx@B`` (``prototype_point_budget=B``), whose prototypes are compared to the exact ones by cosine. Each (host, encoder) runs in a fresh worker process.
 
 Run ``python benchmarks/overhead.py --help``; see benchmarks/README.md.
 """
@@ -56,7 +59,7 @@ DEFAULT_SCENE_SEED = 6  # synth scene with foreground fraction ~0.63-0.67 (2 roo
 NUM_BINS = 1280
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_PLANS = {
-    "tiny": "prefill=10000,50000,100000;train_frozen=10000,50000;train_full=10000,50000",
+    "tiny": "prefill=10000,50000,100000;train_frozen=10000,50000;train_full=10000",
     "spatiallm1.1": "prefill=10000,50000,100000;train_frozen=50000;train_full=10000",
     "spatiallm1.1/utonia": "prefill=50000",
 }
@@ -203,14 +206,16 @@ def check_variant(variant: str) -> str:
 def variant_config(variant: str):
     """The ``RGBBConfig`` of a wrapped variant: "auto" (the default), "separate" (one encoder call per group),
     "nograd" (``prototype_grad="never"``: filtered passes without autograd even when the encoder trains),
-    "codefrozen" (the default config, the stem's code columns frozen by :class:`VariantSwitcher`: what a frozen
-    encoder costs when the code weight does not train, cf. /work/notes/perf_patch.diff),
+    "codefrozen" (``train_code_stem=False``: the stem's code columns fixed, so with a frozen encoder nothing
+    back-propagates into the encoder),
     "approx@<budget>" (``prototype_point_budget=budget``)."""
     from spatiallm_rgbb import RGBBConfig
 
     check_variant(variant)
-    if variant in ("auto", "codefrozen"):
+    if variant == "auto":
         return RGBBConfig()
+    if variant == "codefrozen":
+        return RGBBConfig(train_code_stem=False)
     if variant == "separate":
         return RGBBConfig(prototype_passes="separate")
     if variant == "nograd":
@@ -260,8 +265,6 @@ class VariantSwitcher:
             self.state = {k: v.detach().clone() for k, v in plugin.state_dict().items()}
         else:
             plugin.load_state_dict(self.state)
-        if variant == "codefrozen":
-            plugin.code_stem.weight.requires_grad_(False)
         plugin.shift.register_forward_pre_hook(self.capture)
 
     def calls(self) -> Dict[str, int]:
@@ -349,23 +352,156 @@ def malloc_trim() -> bool:
     return True
 
 
+# A malloc interposer (LD_PRELOAD into the worker processes) counting the bytes of live C-heap blocks and their
+# peak: on CPU the analogue of torch.cuda.max_memory_allocated (torch's CPU allocator uses posix_memalign), blind to
+# what the resident set also holds (freed-but-cached heap, fragmentation).
+MALLOC_SHIM_SOURCE = r"""
+#define _GNU_SOURCE
+#include <errno.h>
+#include <malloc.h>
+#include <stdatomic.h>
+#include <stddef.h>
+#include <unistd.h>
+extern void *__libc_malloc(size_t);
+extern void __libc_free(void *);
+extern void *__libc_calloc(size_t, size_t);
+extern void *__libc_realloc(void *, size_t);
+extern void *__libc_memalign(size_t, size_t);
+static atomic_long live_bytes = 0, peak_bytes = 0;
+static inline void track_alloc(void *p) {
+    if (!p) return;
+    long s = (long)malloc_usable_size(p);
+    long now = atomic_fetch_add_explicit(&live_bytes, s, memory_order_relaxed) + s;
+    long old = atomic_load_explicit(&peak_bytes, memory_order_relaxed);
+    while (now > old && !atomic_compare_exchange_weak_explicit(&peak_bytes, &old, now, memory_order_relaxed,
+                                                               memory_order_relaxed)) {
+    }
+}
+static inline void track_free(void *p) {
+    if (p) atomic_fetch_sub_explicit(&live_bytes, (long)malloc_usable_size(p), memory_order_relaxed);
+}
+void *malloc(size_t n) { void *p = __libc_malloc(n); track_alloc(p); return p; }
+void free(void *p) { track_free(p); __libc_free(p); }
+void *calloc(size_t a, size_t b) { void *p = __libc_calloc(a, b); track_alloc(p); return p; }
+void *realloc(void *q, size_t n) {
+    long before = q ? (long)malloc_usable_size(q) : 0;
+    void *p = __libc_realloc(q, n);
+    if (p) { atomic_fetch_sub_explicit(&live_bytes, before, memory_order_relaxed); track_alloc(p); }
+    else if (q && n == 0) atomic_fetch_sub_explicit(&live_bytes, before, memory_order_relaxed);
+    return p;
+}
+void *memalign(size_t a, size_t n) { void *p = __libc_memalign(a, n); track_alloc(p); return p; }
+void *aligned_alloc(size_t a, size_t n) { return memalign(a, n); }
+int posix_memalign(void **out, size_t a, size_t n) {
+    if (a < sizeof(void *) || (a & (a - 1))) return EINVAL;
+    void *p = __libc_memalign(a, n);
+    if (!p) return ENOMEM;
+    track_alloc(p);
+    *out = p;
+    return 0;
+}
+void *valloc(size_t n) { return memalign((size_t)sysconf(_SC_PAGESIZE), n); }
+void *pvalloc(size_t n) {
+    size_t page = (size_t)sysconf(_SC_PAGESIZE);
+    return memalign(page, (n + page - 1) / page * page);
+}
+long rgbb_live_bytes(void) { return atomic_load(&live_bytes); }
+long rgbb_peak_bytes(void) { return atomic_load(&peak_bytes); }
+void rgbb_reset_peak(void) { atomic_store(&peak_bytes, atomic_load(&live_bytes)); }
+"""
+MALLOC_SHIM_ENV = "RGBB_MALLOC_SHIM"
+
+
+def build_malloc_shim(cache_dir: Optional[Path] = None) -> Optional[Path]:
+    """Compile :data:`MALLOC_SHIM_SOURCE` once (Linux + glibc + a C compiler); the .so path, or None."""
+    import hashlib
+    import shutil
+
+    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+        return None
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        return None
+    digest = hashlib.sha256(MALLOC_SHIM_SOURCE.encode()).hexdigest()[:12]
+    cache = Path(cache_dir or Path(tempfile.gettempdir()) / "spatiallm_rgbb_bench")
+    so = cache / f"malloc_peak_{digest}.so"
+    if so.is_file():
+        return so
+    cache.mkdir(parents=True, exist_ok=True)
+    src = cache / f"malloc_peak_{digest}.c"
+    src.write_text(MALLOC_SHIM_SOURCE)
+    tmp = so.with_suffix(f".{os.getpid()}.tmp")
+    proc = subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(tmp), str(src)], capture_output=True, text=True)
+    if proc.returncode != 0:
+        return None
+    tmp.replace(so)
+    return so
+
+
+class MallocCounter:
+    """The interposer loaded in this process (see :data:`MALLOC_SHIM_SOURCE`), or ``available = False``."""
+
+    def __init__(self) -> None:
+        self.lib = None
+        path = os.environ.get(MALLOC_SHIM_ENV)
+        if not path or path not in os.environ.get("LD_PRELOAD", ""):
+            return
+        import ctypes
+
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            return
+        lib.rgbb_live_bytes.restype = ctypes.c_long
+        lib.rgbb_peak_bytes.restype = ctypes.c_long
+        before = lib.rgbb_live_bytes()
+        probe = torch.empty(1 << 20, dtype=torch.uint8)  # 1 MiB through torch's CPU allocator
+        seen = lib.rgbb_live_bytes() - before
+        del probe
+        if seen >= 1 << 20:  # it really interposes torch's allocations
+            self.lib = lib
+
+    @property
+    def available(self) -> bool:
+        return self.lib is not None
+
+    def reset(self) -> int:
+        self.lib.rgbb_reset_peak()
+        return int(self.lib.rgbb_live_bytes())
+
+    def peak(self) -> int:
+        return int(self.lib.rgbb_peak_bytes())
+
+    def live(self) -> int:
+        return int(self.lib.rgbb_live_bytes())
+
+
 class PeakMemory:
     """Peak memory of one run above its starting level.
 
-    CUDA: ``max_memory_allocated`` after ``reset_peak_memory_stats``. CPU (Linux): after ``gc.collect`` and glibc
-    ``malloc_trim(0)`` (so memory freed by earlier runs is not counted as resident), the resident-set high-water
-    mark reset by writing 5 to ``/proc/self/clear_refs``; where that is refused, a 1 ms sampling thread.
+    CUDA: ``max_memory_allocated`` after ``reset_peak_memory_stats``. CPU: the peak of live C-heap bytes counted
+    by the malloc interposer (:class:`MallocCounter`, when the worker runs with it), and in any case the
+    resident-set high-water mark (Linux: reset by writing 5 to ``/proc/self/clear_refs`` after ``gc.collect`` and
+    glibc ``malloc_trim(0)``; else a 1 ms sampling thread), which also counts freed-but-cached heap.
     """
 
     def __init__(self, device: torch.device) -> None:
         self.device = device
-        self.method = "cuda.max_memory_allocated" if device.type == "cuda" else self._cpu_method()
+        self.counter = MallocCounter() if device.type != "cuda" else None
+        self.rss_method = self._rss_method()
+        if device.type == "cuda":
+            self.method = "cuda.max_memory_allocated"
+        elif self.counter.available:
+            self.method = "malloc_live_bytes"
+        else:
+            self.method = self.rss_method
         self._sampler: Optional[threading.Thread] = None
         self._stop = threading.Event()
         self._sampled = 0
+        self._base: Dict[str, int] = {}
 
     @staticmethod
-    def _cpu_method() -> str:
+    def _rss_method() -> str:
         if _proc_status_kb("VmHWM") is None:
             return "unavailable"
         try:
@@ -374,42 +510,62 @@ class PeakMemory:
         except OSError:
             return "rss_sampling_1ms"
 
-    def current(self) -> int:
-        if self.device.type == "cuda":
-            return int(torch.cuda.memory_allocated(self.device))
+    @staticmethod
+    def rss() -> int:
         kb = _proc_status_kb("VmRSS")
         return 0 if kb is None else kb * 1024
 
-    def start(self) -> int:
+    def current(self) -> int:
+        """Bytes held now by the primary method."""
+        if self.device.type == "cuda":
+            return int(torch.cuda.memory_allocated(self.device))
+        return self.counter.live() if self.counter.available else self.rss()
+
+    def start(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
-            return self.current()
+            self._base = {"primary": self.current()}
+            return
         malloc_trim()
-        if self.method == "rss_hwm_clear_refs":
+        if self.rss_method == "rss_hwm_clear_refs":
             Path("/proc/self/clear_refs").write_text("5")
-        elif self.method == "rss_sampling_1ms":
+        elif self.rss_method == "rss_sampling_1ms":
             self._stop.clear()
-            self._sampled = self.current()
+            self._sampled = self.rss()
 
             def sample():
                 while not self._stop.is_set():
-                    self._sampled = max(self._sampled, self.current())
+                    self._sampled = max(self._sampled, self.rss())
                     time.sleep(0.001)
 
             self._sampler = threading.Thread(target=sample, daemon=True)
             self._sampler.start()
-        return self.current()
+        self._base = {"rss": self.rss()}
+        self._base["primary"] = self.counter.reset() if self.counter.available else self._base["rss"]
 
-    def peak(self) -> Optional[int]:
-        if self.device.type == "cuda":
-            return int(torch.cuda.max_memory_allocated(self.device))
-        if self.method == "rss_hwm_clear_refs":
+    def _rss_peak(self) -> Optional[int]:
+        if self.rss_method == "rss_hwm_clear_refs":
             return _proc_status_kb("VmHWM") * 1024
-        if self.method == "rss_sampling_1ms":
+        if self.rss_method == "rss_sampling_1ms":
             self._stop.set()
             self._sampler.join()
-            return max(self._sampled, self.current())
+            return max(self._sampled, self.rss())
         return None
+
+    def stop(self) -> Dict[str, Optional[int]]:
+        """Peak deltas of the run: ``delta`` (primary method) and ``rss_delta`` (resident set; None on CUDA)."""
+        if self.device.type == "cuda":
+            return {"delta": int(torch.cuda.max_memory_allocated(self.device)) - self._base["primary"], "rss_delta": None}
+        rss_peak = self._rss_peak()
+        rss_delta = None if rss_peak is None else max(0, rss_peak - self._base["rss"])
+        delta = max(0, self.counter.peak() - self._base["primary"]) if self.counter.available else rss_delta
+        return {"delta": delta, "rss_delta": rss_delta}
+
+    def retained(self) -> Optional[int]:
+        """What the primary method holds now beyond the level at :meth:`start`."""
+        if self.device.type != "cuda":
+            malloc_trim()
+        return self.current() - self._base["primary"]
 
 
 def state_bytes(model: torch.nn.Module) -> int:
@@ -436,6 +592,7 @@ class Sample:
     peak_delta_bytes: Optional[int]
     peak_bytes: Optional[int]
     state_bytes: int
+    rss_peak_delta_bytes: Optional[int]
     retained_bytes: Optional[int]
 
 
@@ -446,23 +603,17 @@ def measure(fn: Callable[[], None], model, timer: EncoderTimer, memory: PeakMemo
     calls0 = switcher.calls()
     timer.reset()
     _sync(device)
-    base = memory.start()
+    memory.start()
     w0, c0 = time.perf_counter(), time.process_time()
     fn()
     _sync(device)
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-    peak = memory.peak()
+    peaks = memory.stop()
     gc.collect()
-    if device.type != "cuda":
-        malloc_trim()
-    after = memory.current()
+    retained = memory.retained()
     calls1 = switcher.calls()
     sb = state_bytes(model)
-    delta = None if peak is None else max(0, peak - base)
-    if device.type == "cuda" and peak is not None:
-        total = peak  # max_memory_allocated already holds the weights
-    else:
-        total = None if delta is None else sb + delta
+    delta = peaks["delta"]
     return Sample(
         wall_s=wall,
         cpu_s=cpu,
@@ -471,9 +622,10 @@ def measure(fn: Callable[[], None], model, timer: EncoderTimer, memory: PeakMemo
         encoder_calls=timer.calls,
         filtered_calls=calls1["filtered"] - calls0["filtered"],
         peak_delta_bytes=delta,
-        peak_bytes=total,
+        peak_bytes=None if delta is None else sb + delta,
         state_bytes=sb,
-        retained_bytes=None if peak is None else after - base,
+        rss_peak_delta_bytes=peaks["rss_delta"],
+        retained_bytes=retained,
     )
 
 
@@ -523,7 +675,8 @@ def spread(values: Sequence[float]) -> Dict[str, Any]:
             "n": int(v.size)}
 
 
-RATIO_FIELDS = ("wall_s", "cpu_s", "encoder_wall_s", "encoder_cpu_s", "peak_bytes", "peak_delta_bytes")
+RATIO_FIELDS = ("wall_s", "cpu_s", "encoder_wall_s", "encoder_cpu_s", "peak_bytes", "peak_delta_bytes",
+                "rss_peak_delta_bytes")
 
 
 def paired_ratios(repeats: Sequence[Dict[str, Dict[str, Any]]], variant: str, key: str) -> List[Optional[float]]:
@@ -688,6 +841,7 @@ def run_case(host: str, encoder: str, plan: Dict[str, List[int]], repeats: int, 
                 f"(floor {row['floor']:.3f}) peak x{_fmt(r_auto.get('peak_bytes'))}")
     timer.remove()
     return {"host": host, "encoder": encoder, "threads": int(threads), "memory_method": memory.method,
+            "rss_method": memory.rss_method,
             "device": device, "vocab_size": int(model.config.vocab_size), "plan": plan, "variants": variants, "inputs": [inputs[n].describe() for n in points],
             "rows": rows, "seconds": time.perf_counter() - t0}
 
@@ -915,7 +1069,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace
                    help="the same, SpatialLM1.1 host")
     p.add_argument("--big-separate", action="store_true", help="also time 'separate' on the SpatialLM1.1 host")
     p.add_argument("--big-nograd", action="store_true", help="also time 'nograd' (train_full) on the SpatialLM1.1 host")
-    p.add_argument("--codefrozen", action="store_true", help="also time 'codefrozen' (train_frozen, both hosts)")
+    p.add_argument("--no-codefrozen", action="store_true", help="skip the 'codefrozen' variant of train_frozen")
     p.add_argument("--big-vocab", type=int, default=None, help="vocabulary of the SpatialLM1.1 host's embedding and "
                    "LM head (Qwen2: 151936; default: the reference tokenizer's 600)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1: on a shared CPU more "
@@ -925,6 +1079,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace
     p.add_argument("--out", default=str(REPO / "docs" / "perf" / "overhead.json"))
     p.add_argument("--png", default=None, help="plot path (default: --out with .png)")
     p.add_argument("--note", default="", help="free text stored in the JSON (e.g. 'CPU shared with another job')")
+    p.add_argument("--no-malloc-shim", action="store_true", help="CPU peak memory from the resident set only (default: "
+                   "also compile and preload a malloc counter into the workers and report peak live bytes)")
     p.add_argument("--in-process", action="store_true", help="run the cases in this process (default: one fresh "
                    "worker process per (host, encoder))")
     p.add_argument("--replot", default=None, metavar="JSON", help="re-evaluate the targets of a finished run's JSON "
@@ -961,7 +1117,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Tuple[argparse.Namespace
         separate={"tiny": True, "spatiallm1.1": bool(args.big_separate)},
         nograd={"tiny": True, "spatiallm1.1": bool(args.big_nograd)},
         threads=args.threads, device=args.device, scene_seed=args.scene_seed, case_warmup=not args.no_case_warmup,
-        codefrozen=bool(args.codefrozen), big_vocab=args.big_vocab,
+        codefrozen=not args.no_codefrozen, big_vocab=args.big_vocab,
     )
     return args, plan
 
@@ -976,12 +1132,15 @@ def case_kwargs(plan: Plan, host: str, encoder: str) -> Dict[str, Any]:
                 vocab_size=plan.big_vocab if host == "spatiallm1.1" else None)
 
 
-def run_worker_subprocess(kwargs: Dict[str, Any]) -> Dict[str, Any]:
-    """Run one case in a fresh Python process (thread environment set); return its result."""
+def run_worker_subprocess(kwargs: Dict[str, Any], malloc_shim: Optional[Path] = None) -> Dict[str, Any]:
+    """Run one case in a fresh Python process (thread environment set, the malloc counter preloaded if given)."""
     with tempfile.TemporaryDirectory(prefix="rgbb_overhead_") as tmp:
         out = Path(tmp) / "case.json"
         env = {**os.environ, "OMP_NUM_THREADS": str(kwargs["threads"]), "MKL_NUM_THREADS": str(kwargs["threads"]),
                "TOKENIZERS_PARALLELISM": "false"}
+        if malloc_shim is not None:
+            env["LD_PRELOAD"] = " ".join([str(malloc_shim), *([env["LD_PRELOAD"]] if env.get("LD_PRELOAD") else [])])
+            env[MALLOC_SHIM_ENV] = str(malloc_shim)
         cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(kwargs), "--worker-out", str(out)]
         proc = subprocess.run(cmd, env=env)
         if proc.returncode != 0 or not out.is_file():
@@ -989,17 +1148,26 @@ def run_worker_subprocess(kwargs: Dict[str, Any]) -> Dict[str, Any]:
         return json.loads(out.read_text())
 
 
-def run_plan(plan: Plan, in_process: bool = False, log: Callable[[str], None] = print) -> Dict[str, Any]:
-    """Run every case of ``plan`` with a non-empty plan; returns the report dict (``command``/``note`` unset)."""
+def run_plan(plan: Plan, in_process: bool = False, log: Callable[[str], None] = print,
+             malloc_shim: bool = True) -> Dict[str, Any]:
+    """Run every case of ``plan`` with a non-empty plan; returns the report dict (``command``/``note`` unset).
+
+    ``malloc_shim``: on CPU, compile and preload the malloc counter into the workers (peak live bytes); without it
+    (or in-process) peak memory falls back to the resident set.
+    """
     t0 = time.perf_counter()
     machine = machine_info(plan.threads, plan.device)
+    shim = build_malloc_shim() if malloc_shim and not in_process and plan.device == "cpu" else None
+    machine["malloc_shim"] = str(shim) if shim else None
+    if malloc_shim and shim is None and plan.device == "cpu" and not in_process:
+        log("malloc counter unavailable (needs Linux, glibc and a C compiler): peak memory from the resident set")
     results = []
     for host, encoder in plan.cases:
         kwargs = case_kwargs(plan, host, encoder)
         if not kwargs["plan"]:
             log(f"[{host}/{encoder}] skipped (empty plan)")
             continue
-        results.append(run_case(**kwargs, log=log) if in_process else run_worker_subprocess(kwargs))
+        results.append(run_case(**kwargs, log=log) if in_process else run_worker_subprocess(kwargs, shim))
     machine["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     return {
         "schema": SCHEMA,
@@ -1021,7 +1189,7 @@ def summary_lines(report: Dict[str, Any]) -> List[str]:
     lines = [f"machine: {m['cpu_model']}, {m['logical_cores']} cores, torch {m['torch']}, {m['torch_threads']} "
              f"thread(s), device {m['device']}; load average {m.get('load_average_at_start')} -> "
              f"{m.get('load_average_at_end')}",
-             f"{'host/encoder':<21}{'N':>7}{'f':>6}{'op':>13}{'variant':>12}  {'cpu':<21}{'wall':<21}"
+             f"{'host/encoder':<21}{'N':>7}{'f':>6}{'op':>13}{'variant':>13}  {'cpu':<21}{'wall':<21}"
              f"{'encoder cpu':<21}{'encoder wall':<21}{'peak':<21}{'unwrapped cpu / peak':<22}"]
     for case in report["results"]:
         for row in case["rows"]:
@@ -1029,7 +1197,7 @@ def summary_lines(report: Dict[str, Any]) -> List[str]:
             u_peak = np.median([r["unwrapped"]["peak_bytes"] or 0 for r in row["repeats"]])
             for v, s in row["ratios"].items():
                 lines.append(f"{case['host'] + '/' + case['encoder']:<21}{row['n_points']:>7}"
-                             f"{row['foreground_fraction']:>6.2f}{row['op']:>13}{v:>12}  {_fmt(s['cpu_s']):<21}"
+                             f"{row['foreground_fraction']:>6.2f}{row['op']:>13}{v:>13}  {_fmt(s['cpu_s']):<21}"
                              f"{_fmt(s['wall_s']):<21}{_fmt(s['encoder_cpu_s']):<21}{_fmt(s['encoder_wall_s']):<21}"
                              f"{_fmt(s['peak_bytes']):<21}{u_cpu:.1f} s / {_fmt_bytes(u_peak)}")
             for v, agree in row["prototypes"].items():
@@ -1069,7 +1237,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         src.with_suffix(".txt").write_text("\n".join([report.get("command", ""), report.get("note", ""), *lines]) + "\n")
         print("\n".join(lines))
         return 0
-    report = run_plan(plan, in_process=args.in_process, log=lambda m: print(m, flush=True))
+    report = run_plan(plan, in_process=args.in_process, log=lambda m: print(m, flush=True),
+                      malloc_shim=not args.no_malloc_shim)
     report["command"] = " ".join(["python", "benchmarks/overhead.py", *(sys.argv[1:] if argv is None else list(argv))])
     report["note"] = args.note
     out = Path(args.out)

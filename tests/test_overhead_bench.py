@@ -170,3 +170,24 @@ def test_smoke_run_structure_and_paired_ratios(tmp_path):
     lines = bench.summary_lines(report)
     assert any("approx@128" in line and "prefill" in line for line in lines)
     assert any(line.startswith("targets (cpu basis)") for line in lines)
+
+
+def test_malloc_counter_sees_torch_cpu_allocations(tmp_path):
+    """The preloaded interposer counts torch's CPU allocations: a 64 MiB tensor raises the peak by >= 64 MiB and
+    its release brings the live count back, which the resident set cannot show reliably."""
+    import subprocess
+
+    shim = bench.build_malloc_shim(tmp_path)
+    if shim is None:
+        pytest.skip("needs Linux, glibc and a C compiler")
+    script = (
+        "import json, sys, torch; sys.path.insert(0, %r); import overhead as b; m = b.MallocCounter(); "
+        "assert m.available; base = m.reset(); t = torch.ones(64 << 20, dtype=torch.uint8); del t; "
+        "print(json.dumps({'peak': m.peak() - base, 'live': m.live() - base}))" % str(ROOT / "benchmarks")
+    )
+    env = {**__import__("os").environ, "LD_PRELOAD": str(shim), bench.MALLOC_SHIM_ENV: str(shim)}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["peak"] >= 64 << 20 and abs(got["live"]) < 1 << 20
+    # without the preload the counter says it is unavailable instead of reporting zeros
+    assert not bench.MallocCounter().available
