@@ -166,6 +166,24 @@ def test_code_sensitivity_measures_what_the_controls_change():
     assert code_sensitivity(aggregate({"tasks": [_task("raw", 0, 0.3)], "config": {}})) is None
 
 
+def test_controls_on_one_seed_are_compared_with_that_seed_only():
+    """Controls run on the first seed's model: a control identical to that model's plain evaluation must show no
+    change, even though the plain row's mean is over three seeds (a mean-vs-mean comparison would mix seeds)."""
+    from spatiallm_rgbb.bench.report import code_sensitivity
+
+    tasks = [_task("full", s, v) for s, v in enumerate([0.40, 0.50, 0.60])]
+    tasks[0]["conditions"]["perturb"] = dict(tasks[0]["conditions"]["base"])
+    rows = aggregate({"tasks": tasks, "config": {}})
+    assert rows["full"]["metrics"]["layout_f1@0.25"]["mean"] == pytest.approx(0.50)
+    c = compare(rows, "full@perturb", "full", "layout_f1@0.25")
+    assert c["diff"] == pytest.approx(0.0) and c["n_b"] == 1 and c["verdict"] == "within seed spread"
+    assert code_sensitivity(rows)["max_abs_delta_f1"] == pytest.approx(0.0)
+    tasks[0]["conditions"]["perturb"] = _task("full", 0, 0.30)["conditions"]["base"]
+    rows = aggregate({"tasks": tasks, "config": {}})
+    assert compare(rows, "full@perturb", "full", "layout_f1@0.25")["diff"] == pytest.approx(-0.10)
+    assert code_sensitivity(rows)["max_abs_delta_f1"] == pytest.approx(0.10)
+
+
 # ---------------------------------------------------------------------------------------------- smoke run
 @pytest.mark.slow
 def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):

@@ -77,6 +77,7 @@ def aggregate(bench: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
             "label": label,
             "seeds": [t["seed"] for t, _ in items],
             "metrics": metrics,
+            "per_seed": {m: {int(t["seed"]): e["metrics"].get(m) for t, e in items} for m, _ in ALL_METRICS},
             "train_time_s": _stats([t["train"]["train_time_s"] for t, _ in items]),
             "final_loss": _stats([t["train"]["final_loss"] for t, _ in items]),
             "latency_s": _stats([e["generation"]["latency_s"] for _, e in items]),
@@ -94,6 +95,10 @@ def compare(rows: Mapping[str, Mapping], a: str, b: str, metric: str) -> Optiona
     if a not in rows or b not in rows:
         return None
     ma, mb = rows[a]["metrics"][metric], rows[b]["metrics"][metric]
+    if a.startswith(b + "@") and set(rows[a]["seeds"]) != set(rows[b]["seeds"]):
+        # an inference-only control runs on some seeds of its model: compare with the same seeds' plain evaluation
+        per_seed = rows[b].get("per_seed", {}).get(metric, {})
+        mb = _stats([per_seed.get(int(s)) for s in rows[a]["seeds"]])
     if ma["mean"] is None or mb["mean"] is None:
         return None
     sds = [s for s in (ma["std"], mb["std"]) if s is not None]
@@ -115,8 +120,8 @@ def compare(rows: Mapping[str, Mapping], a: str, b: str, metric: str) -> Optiona
 
 def code_sensitivity(rows: Mapping[str, Mapping]) -> Optional[Dict[str, Any]]:
     """How much the trained ``full`` models react to their code at inference: the largest change of a teacher-forced
-    loss (``nll_*``) and of any F1 between the plain evaluation and each control (per-seed means). Near zero means
-    the models do not use the code."""
+    loss (``nll_*``) and of any F1 between the plain evaluation and each control, paired per seed (the same
+    trained model). Near zero means the models do not use the code."""
     if "full" not in rows:
         return None
     ctrl = [k for k in rows if k.startswith("full@")]
@@ -125,9 +130,15 @@ def code_sensitivity(rows: Mapping[str, Mapping]) -> Optional[Dict[str, Any]]:
     nll = [m for m, _ in NLL_METRICS]
     f1 = [m for m, _ in METRICS if "f1" in m]
     out: Dict[str, Any] = {"controls": ctrl}
+    base = rows["full"].get("per_seed", {})
     for name, keys in (("max_abs_delta_nll", nll), ("max_abs_delta_f1", f1)):
-        deltas = [abs(rows[k]["metrics"][m]["mean"] - rows["full"]["metrics"][m]["mean"]) for k in ctrl for m in keys
-                  if rows[k]["metrics"][m]["mean"] is not None and rows["full"]["metrics"][m]["mean"] is not None]
+        deltas = []
+        for k in ctrl:
+            for m in keys:
+                for seed, value in rows[k].get("per_seed", {}).get(m, {}).items():
+                    plain = base.get(m, {}).get(seed)
+                    if value is not None and plain is not None:  # the same trained model, with and without
+                        deltas.append(abs(value - plain))
         out[name] = max(deltas) if deltas else None
     return out
 
@@ -219,7 +230,8 @@ def render_markdown(bench: Mapping[str, Any], rows: Mapping[str, Mapping], check
     ctrl = ["raw", "full"] + sorted([k for k in rows if k.startswith("full@intensity_")],
                                     key=lambda k: -float(k.rsplit("_", 1)[1]))
     lines += ["## Control strength: code intensity at inference (no retraining)", "",
-              "The point-input reference is the raw-input model.", ""]
+              "The point-input reference is the raw-input model. The controls run on the first seed's trained `full` "
+              "model (`control_seeds`); the Honesty section compares each with that seed's plain evaluation.", ""]
     lines += _table(rows, ctrl, METRICS[6:]) + [""]
     if plots.get("control_curve"):
         lines += [f"![control-strength curve]({plots['control_curve']})", ""]
