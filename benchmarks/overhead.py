@@ -922,13 +922,17 @@ def evaluate_targets(results: Sequence[Dict[str, Any]], key: str = "cpu") -> Lis
                     share = float(np.median([r["unwrapped"][e_field] / r["unwrapped"][t_field] for r in row["repeats"]]))
                     add("prefill_spatiallm11_50k_le_1.10", where, auto[t_field], 1.10, encoder_share=share,
                         floor_from_encoder_share=1.0 + row["foreground_fraction"] * share)
-            if row["op"] == "train_frozen" and auto.get(t_field, {}).get("median") is not None:
-                add("train_frozen_le_1.15", where, auto[t_field], 1.15)
-            if big and key == "cpu" and auto.get("peak_bytes", {}).get("median") is not None:
-                s = auto["peak_bytes"]
-                out.append({"target": "peak_memory_spatiallm11_le_1.10", **where, "basis": "peak_bytes",
-                            "value": s["median"], "iqr": [s["q1"], s["q3"]], "range": [s["min"], s["max"]],
-                            "n": s["n"], "limit": 1.10, "met": bool(s["median"] <= 1.10)})
+            # the default, and the train_code_stem=False recipe where it was measured (reported as its own line)
+            for v in ("auto", "codefrozen"):
+                r = row["ratios"].get(v, {})
+                vwhere = where if v == "auto" else {**where, "variant": v}
+                if row["op"] == "train_frozen" and r.get(t_field, {}).get("median") is not None:
+                    add("train_frozen_le_1.15", vwhere, r[t_field], 1.15)
+                if big and key == "cpu" and r.get("peak_bytes", {}).get("median") is not None:
+                    s = r["peak_bytes"]
+                    out.append({"target": "peak_memory_spatiallm11_le_1.10", **vwhere, "basis": "peak_bytes",
+                                "value": s["median"], "iqr": [s["q1"], s["q3"]], "range": [s["min"], s["max"]],
+                                "n": s["n"], "limit": 1.10, "met": bool(s["median"] <= 1.10)})
     return out
 
 
