@@ -236,3 +236,12 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     again = run_bench(cfg, log=lambda s: None)  # finished tasks are reused, nothing retrained
     assert full_result.stat().st_mtime_ns == stamp and weights.stat().st_mtime_ns == weights_stamp
     assert again["tasks"][0]["train"] == bench["tasks"][0]["train"]
+
+
+def test_run_workers_keeps_payload_order_in_and_out_of_process():
+    from spatiallm_rgbb.bench.run import run_workers
+
+    payloads = [-3, 1, -2, 5]
+    assert run_workers(abs, payloads, jobs=1) == [3, 1, 2, 5]
+    assert run_workers(abs, payloads, jobs=2) == [3, 1, 2, 5]  # spawned processes, results in payload order
+    assert run_workers(abs, [], jobs=2) == []

@@ -835,6 +835,17 @@ def run_bench(cfg: BenchConfig, log: Log = print, report: bool = True, command: 
         marker.unlink(missing_ok=True)
 
 
+def run_workers(worker: Callable[[Any], Dict[str, Any]], payloads: Sequence[Any], jobs: int) -> List[Dict[str, Any]]:
+    """``worker`` on every payload, in order: in this process for one job or payload, else in ``jobs`` spawned
+    processes (one payload each, so every task starts from a fresh interpreter)."""
+    if jobs > 1 and len(payloads) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(processes=min(jobs, len(payloads)), maxtasksperchild=1) as pool:
+            return list(pool.imap(worker, payloads))
+    return [worker(p) for p in payloads]
+
+
 def _run_bench(cfg: BenchConfig, log: Log, report: bool, command: Optional[str], t_start: float) -> Dict[str, Any]:
     out = Path(cfg.out_dir)
     write_json(out / "bench_config.json", cfg.to_dict())
@@ -857,15 +868,7 @@ def _run_bench(cfg: BenchConfig, log: Log, report: bool, command: Optional[str],
             else:
                 pending.append(backbone)
         payloads = [(cfg.to_dict(), b) for b in pending]
-        if cfg.jobs > 1 and len(pending) > 1:
-            import multiprocessing as mp
-
-            with mp.get_context("spawn").Pool(processes=min(cfg.jobs, len(pending)), maxtasksperchild=1) as pool:
-                for b, res in zip(pending, pool.imap(_pretrain_worker, payloads)):
-                    pretrained[b] = res
-        else:
-            for b, p in zip(pending, payloads):
-                pretrained[b] = _pretrain_worker(p)
+        pretrained.update(zip(pending, run_workers(_pretrain_worker, payloads, cfg.jobs)))
         failed = [b for b, r in pretrained.items() if r.get("status") != "ok"]
         if failed:
             raise RuntimeError(f"pretraining failed for {failed}; see {Path(cfg.out_dir) / 'pretrained'}/<backbone>/error.json")
@@ -882,16 +885,7 @@ def _run_bench(cfg: BenchConfig, log: Log, report: bool, command: Optional[str],
             todo.append(t)
     log(f"{len(tasks)} tasks, {len(todo)} to run with {cfg.jobs} job(s) x {cfg.threads} thread(s)")
     payloads = [(cfg.to_dict(), t.variant, t.seed) for t in todo]
-    if cfg.jobs > 1 and len(todo) > 1:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(processes=min(cfg.jobs, len(todo)), maxtasksperchild=1) as pool:
-            for t, res in zip(todo, pool.imap(_worker, payloads)):
-                results[t] = res
-    else:
-        for t, p in zip(todo, payloads):
-            results[t] = _worker(p)
+    results.update(zip(todo, run_workers(_worker, payloads, cfg.jobs)))
 
     bench = {
         "config": cfg.to_dict(),
