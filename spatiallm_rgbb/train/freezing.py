@@ -14,8 +14,9 @@ recipe                     frozen (substring of the parameter name)   trains
 
 Names are the host's own (looked up through PEFT / DDP containers, whose ``base_model.model.`` prefix would
 otherwise match ``model`` everywhere). The plugin's ``rgbb.*`` parameters avoid those substrings on purpose and
-are always set trainable here, whatever the recipe (the stem's code columns only if ``RGBBConfig.train_code_stem``). Unlike SpatialLM, which only ever freezes, every other
-parameter is set to ``not frozen``, so the result does not depend on what was trainable before.
+are always set trainable here, whatever the recipe (the stem's code columns only if
+``RGBBConfig.train_code_stem``). Unlike SpatialLM, which only ever freezes, every other parameter is set to
+``not frozen``, so the result does not depend on what was trainable before.
 """
 
 from __future__ import annotations
@@ -72,9 +73,7 @@ def apply_freezing(model: nn.Module, recipe: Optional[str] = "full") -> Dict[str
     counts = {"trainable": 0, "frozen": 0, "plugin_trainable": 0}
     seen = set()
     for name, p in host.named_parameters():
-        if name.startswith(PLUGIN_ATTR + "."):
-            pass
-        else:
+        if not name.startswith(PLUGIN_ATTR + "."):  # the plugin's flags were set above
             p.requires_grad_(not any(s in name for s in forbidden))
         if id(p) in seen:
             continue

@@ -85,9 +85,7 @@ def _set_plugin_and_projector_trainable(host: nn.Module, train_adapter: bool, tr
     projector_attr = plugin.config.projector_attr
     plugin.set_trainable(bool(train_adapter))  # honours RGBBConfig.train_code_stem
     for name, p in host.named_parameters():
-        if name.startswith(PLUGIN_ATTR + "."):
-            continue
-        elif name.startswith(projector_attr + "."):
+        if name.startswith(projector_attr + "."):
             p.requires_grad_(bool(train_projector))
 
 
