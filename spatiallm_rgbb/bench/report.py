@@ -326,10 +326,11 @@ def reading_section(bench: Mapping[str, Any], rows: Mapping[str, Mapping], keys:
         if m.get("nll_all_other_scene", {}).get("mean") is None:
             continue
         gaps = []
-        for kind in ("all", "wall", "opening", "box"):
-            own = [v for v in m[f"nll_{kind}"]["values"]]
-            other = [v for v in m[f"nll_{kind}_other_scene"]["values"]]
-            gaps.append(None if not own or len(own) != len(other) else float(np.mean(np.subtract(other, own))))
+        per_seed = r.get("per_seed", {})
+        for kind in ("all", "wall", "opening", "box"):  # paired per seed, like the controls in compare()
+            own, other = per_seed.get(f"nll_{kind}", {}), per_seed.get(f"nll_{kind}_other_scene", {})
+            diffs = [other[s] - own[s] for s in own if own[s] is not None and other.get(s) is not None]
+            gaps.append(float(np.mean(diffs)) if diffs else None)
         lines.append(f"| {r['label']} | {len(r['seeds'])} | {_f(m['nll_all']['mean'])} | "
                      f"{_f(m['nll_all_other_scene']['mean'])} | "
                      + " | ".join("-" if g is None else f"{g:+.4f}" for g in gaps) + " |")

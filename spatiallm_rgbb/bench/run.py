@@ -560,6 +560,10 @@ def generate_layouts(model, dataset, records: list, tokenizer, cfg: BenchConfig,
 LINE_KINDS = (("wall", "wall_"), ("door", "door_"), ("window", "window_"), ("box", "bbox_"))
 
 
+# which held-out loss a token of each line kind counts towards (besides "all")
+_NLL_GROUPS = {"wall": ("wall",), "door": ("opening",), "window": ("opening",), "box": ("box",)}
+
+
 def token_line_kinds(tokenizer, answer: str) -> Tuple[List[int], List[str]]:
     """Token ids of ``answer`` and, per token, the kind of layout line it belongs to (``wall``, ``door``,
     ``window``, ``box`` or ``other``); a line's newline belongs to that line."""
@@ -607,7 +611,7 @@ def teacher_forced_nll(model, dataset, records: list, tokenizer, cfg: BenchConfi
         a = len(target)
         nll = F.cross_entropy(logits[-a - 1:-1].float(), target, reduction="none").tolist()
         for kind, value in zip(kinds, nll):
-            for key in {"wall": ("wall",), "door": ("opening",), "window": ("opening",), "box": ("box",)}.get(kind, ()):
+            for key in _NLL_GROUPS.get(kind, ()):
                 sums[key] = sums.get(key, 0.0) + value
                 counts[key] = counts.get(key, 0) + 1
             sums["all"] = sums.get("all", 0.0) + value
