@@ -104,7 +104,7 @@ def test_infer_translates_the_prediction_by_the_clouds_minimum_corner(files, mon
         seen["rows"] = point_cloud
         return BINS_TEXT
 
-    monkeypatch.setattr(infer, "generate_layout_text", fake_generate)
+    monkeypatch.setattr(infer.scene, "generate_layout_text", fake_generate)
     out = root / "known.txt"
     rc = infer.main(["-p", str(root / "scenes" / "other.ply"), "-o", str(out), "--adapter", str(root / "adapter"),
                      "--no_cleanup", *_args(files)])

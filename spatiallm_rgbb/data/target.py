@@ -21,6 +21,7 @@ import numpy as np
 from ..codes import FURNITURE, OTHER
 from .groups import GroupLike, group_id
 from .preprocess import grid_size_for
+from .voxel import voxel_lookup
 
 
 def _target_group(group: GroupLike) -> int:
@@ -133,13 +134,7 @@ def target_groups_from_point_map(
         raise ValueError(f"voxel_size must be positive, got {voxel_size!r}")
     tv = np.unique(np.floor(tgt / vs).astype(np.int64), axis=0)
     sv = np.floor(sp / vs).astype(np.int64)
-    # membership of scene voxels in the target voxel set, via a joint unique
-    allv = np.concatenate([tv, sv], axis=0)
-    _, inv = np.unique(allv, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    is_target_voxel = np.zeros(inv.max() + 1, dtype=bool)
-    is_target_voxel[inv[: tv.shape[0]]] = True
-    hit = is_target_voxel[inv[tv.shape[0]:]]
+    hit = voxel_lookup(tv, np.ones(tv.shape[0], dtype=bool), sv, default=False)  # scene voxels in the target set
     if not hit.any():
         raise ValueError("no scene point lies in a voxel of the target mask's pixels (check frames / voxel_size)")
     return target_groups_from_indices(sp.shape[0], hit, group)

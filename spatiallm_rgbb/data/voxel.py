@@ -40,6 +40,32 @@ def unique_voxels(grid: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     return voxels, inverse.reshape(-1).astype(np.int64)
 
 
+def voxel_lookup(src_voxels: np.ndarray, src_values: np.ndarray, query_voxels: np.ndarray, default=0) -> np.ndarray:
+    """The value of each query voxel among distinct source voxels, ``default`` where a query voxel is absent.
+
+    Args:
+        src_voxels: (S, 3) integer voxel coordinates, distinct rows.
+        src_values: (S,) values of the source voxels (any dtype ``default`` fits, e.g. int64 or bool).
+        query_voxels: (Q, 3) integer voxel coordinates.
+        default: the value of a query voxel that is not a source voxel.
+
+    Returns:
+        (Q,) array of ``src_values``' dtype.
+    """
+    src = np.asarray(src_voxels, dtype=np.int64).reshape(-1, 3)
+    query = np.asarray(query_voxels, dtype=np.int64).reshape(-1, 3)
+    values = np.asarray(src_values)
+    if values.shape != (src.shape[0],):
+        raise ValueError(f"voxel_lookup: {values.shape} values for {src.shape[0]} source voxels")
+    if query.shape[0] == 0:
+        return np.zeros(0, dtype=values.dtype)
+    _, inv = np.unique(np.concatenate([src, query], axis=0), axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    table = np.full(int(inv.max()) + 1, default, dtype=values.dtype)
+    table[inv[: src.shape[0]]] = values
+    return table[inv[src.shape[0]:]]
+
+
 def group_counts_per_voxel(inverse: np.ndarray, groups: np.ndarray, num_voxels: int) -> np.ndarray:
     """(M, 4) int64 number of points of each group (other, furniture, wall, opening) per voxel."""
     inv = np.asarray(inverse, dtype=np.int64)

@@ -27,10 +27,11 @@ from typing import Callable, Dict, Iterable, Optional, Union
 
 import torch
 from torch import nn
-from transformers import TrainerCallback
+from transformers import AutoConfig, AutoModelForCausalLM, TrainerCallback
 
 from ..adapter_io import CONFIG_NAME, WEIGHTS_NAME, read_adapter, save_adapter
 from ..config import RGBBConfig
+from ..models.registration import register_reference_host
 from ..module import PLUGIN_ATTR
 from ..wrap import get_plugin, unwrap, wrap
 from .callback import find_wrapped_host
@@ -288,10 +289,6 @@ def adapter_from_checkpoint(
 
 
 def _host_from_checkpoint(ckpt: Path) -> nn.Module:
-    from transformers import AutoConfig, AutoModelForCausalLM
-
-    from ..infer import register_reference_host
-
     register_reference_host()
     if not (ckpt / "config.json").is_file():
         raise FileNotFoundError(f"{ckpt} has no config.json to build the host from; pass host_builder=")
