@@ -34,6 +34,7 @@ import types
 from pathlib import Path
 from typing import Any, Dict, Sequence, Union
 
+import torch
 from torch import nn
 
 from ..adapter_io import save_adapter
@@ -42,6 +43,16 @@ from ..wrap import get_plugin, is_wrapped, wrap
 from .callback import find_wrapped_host
 
 PathLike = Union[str, os.PathLike]
+
+# peft >= 0.15 reads ``torch.distributed.tensor.DTensor`` as an attribute while injecting LoRA layers. The submodule
+# is an attribute of ``torch.distributed`` only once something imported it: newer transformers does, transformers
+# 4.46 (SpatialLM's pin) does not, so there ``get_peft_model`` fails with "module 'torch.distributed' has no
+# attribute 'tensor'". Importing it here makes peft work beside either; torch builds without distributed lack it.
+try:
+    import torch.distributed.tensor  # noqa: F401
+except ImportError:  # pragma: no cover - torch built without distributed support
+    pass
+
 DEFAULT_TARGET_MODULES = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 BUNDLE_FILE = "bundle.json"
 LORA_SUBDIR = "lora"
