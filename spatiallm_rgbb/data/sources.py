@@ -134,7 +134,10 @@ def target_groups(points: np.ndarray, path: str, group: str, voxel_size: float) 
         idx = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         raise ValueError(f"{path}: not a readable .npy array ({exc})") from None
-    if idx.dtype == bool and idx.ndim == 1 and idx.shape[0] != n:
+    if idx.ndim != 1:
+        raise ValueError(f"{path}: target must be a 1-D array of point indices or an (N,) bool mask, got shape "
+                         f"{idx.shape}")
+    if idx.dtype == bool and idx.shape[0] != n:
         raise ValueError(f"{path}: target mask has {idx.shape[0]} entries for {n} points")
     try:
         return target_groups_from_indices(n, idx, group)

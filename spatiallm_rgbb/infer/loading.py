@@ -17,6 +17,7 @@ from typing import Any, Optional, Tuple, Union
 import torch
 import transformers
 from packaging import version
+from safetensors import SafetensorError as _SafetensorError
 from torch import nn
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
@@ -133,11 +134,14 @@ def load_model(
 
 
 def _apply_adapter(model: nn.Module, adapter: Path) -> nn.Module:
-    if is_lora_bundle(adapter):
-        return load_lora_bundle(model, adapter)
-    if (adapter / CONFIG_NAME).is_file():
-        wrap(model, adapter=adapter)
-        return model
+    try:
+        if is_lora_bundle(adapter):
+            return load_lora_bundle(model, adapter)
+        if (adapter / CONFIG_NAME).is_file():
+            wrap(model, adapter=adapter)
+            return model
+    except _SafetensorError as exc:  # a truncated / garbage weights file: name the folder, not only the header
+        raise ValueError(f"--adapter {adapter}: unreadable weights file ({exc})") from None
     found = sorted(p.name for p in adapter.iterdir())[:8]
     raise FileNotFoundError(
         f"--adapter {adapter}: neither a save_adapter folder ({CONFIG_NAME}) nor a LoRA bundle (bundle.json); "
