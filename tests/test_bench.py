@@ -12,8 +12,9 @@ import torch
 import spatiallm_rgbb
 from spatiallm_rgbb.bench import BenchConfig, get_variants
 from spatiallm_rgbb.bench.naive_fusion import FUSION_ATTR, attach_naive_fusion, pooled_grid_coords
+from spatiallm_rgbb.bench.decode import decode_to_layout
+from spatiallm_rgbb.bench.prepare import random_code_control
 from spatiallm_rgbb.bench.report import aggregate, compare
-from spatiallm_rgbb.bench.run import decode_to_layout, random_code_control
 from spatiallm_rgbb.models.reference import build_reference_host
 
 
@@ -111,7 +112,7 @@ def test_decode_to_layout_undoes_bins_and_shift():
 
 
 def test_token_line_kinds_follow_the_lines():
-    from spatiallm_rgbb.bench.run import token_line_kinds
+    from spatiallm_rgbb.bench.evaluate import token_line_kinds
     from spatiallm_rgbb.models.tokenizer import build_layout_tokenizer
 
     tok = build_layout_tokenizer()
@@ -195,12 +196,22 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
 
     cfg = BenchConfig.quick(str(tmp_path / "bench"), n_scenes=6, split=(0.67, 0.0, 0.33), max_test_scenes=2,
                             pretrain_steps=3, steps=2, batch_size=2, warmup_steps=0, max_new_tokens=8, seeds=(0, 1),
-                            variants=("raw", "full", "naive_fusion"), intensities=(0.5,))
+                            variants=("raw", "full", "naive_fusion"), intensities=(0.5,), probe=True, probe_steps=2,
+                            probe_seeds=(0,), probe_train_scenes=2, probe_test_scenes=2)
     bench = run_bench(cfg, log=lambda s: None)
     assert [t["status"] for t in bench["tasks"]] == ["ok"] * 5  # raw x2, full x2, naive x1
     data = json.loads((tmp_path / "bench" / "results.json").read_text())
     rows = data["rows"]
-    assert set(rows) == {"raw", "full", "full@perturb", "full@intensity_0.5", "naive_fusion"}
+    assert set(rows) == {"raw", "full", "full@perturb", "full@intensity_0.5", "naive_fusion", "floor_constant",
+                         "floor_random"}
+    assert rows["floor_random"]["seeds"] == [0, 1] and rows["floor_constant"]["trainable"] == 0
+    gate = data["gate"]
+    assert set(gate) >= {"wall_gap", "extent_corr", "wall_f1_corrected", "constant_wall_f1_corrected", "passed"}
+    assert gate["passed"] is False  # 3 pretraining steps cannot read anything
+    for target in ("door", "window", "furniture"):
+        assert set(data["probe"][target]) == {"raw", "rgbb", "random_code", "rgbb_shift"}
+        assert data["probe"][target]["raw"]["seeds"] == [0]
+    assert "corr_wall_f1@0.25" in rows["raw"]["metrics"] and "nll_door" in rows["raw"]["metrics"]
     assert rows["raw"]["seeds"] == [0, 1] and rows["naive_fusion"]["seeds"] == [0]
     assert rows["full@perturb"]["seeds"] == [0]  # controls on the first control_seeds (1) seeds only
 
@@ -209,7 +220,8 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     assert data["pretrained"]["sonata"]["train"]["steps"] == 3 and weights.is_file()
     from safetensors.torch import load_file
 
-    from spatiallm_rgbb.bench.run import build_host, build_variant_model, load_tokenizer
+    from spatiallm_rgbb.bench.hosts import build_host, build_variant_model
+    from spatiallm_rgbb.bench.prepare import load_tokenizer
     from spatiallm_rgbb.bench.variants import get_variants
 
     saved = load_file(str(weights))
@@ -228,7 +240,8 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     for key in ("layout_f1@0.25", "box_f1@0.5", "thin_recall@0.5", "lowsupport_box_f1@0.25", "nll_opening"):
         assert key in rows["full"]["metrics"]
     md = (tmp_path / "bench" / "results.md").read_text()
-    assert "Honesty" in md and "Smoke run" in md
+    assert "Honesty" in md and "Smoke run" in md and "Reading gate" in md and "Mechanism probe" in md
+    assert "Floor: constant answer" in md and "Wall F1c@.25" in md
     plots = tmp_path / "bench" / "plots"
     assert (plots / "control_strength.png").is_file() and (plots / "layout_f1_at_0.25.png").is_file()
     full_result = tmp_path / "bench" / "runs" / "full" / "seed0" / "result.json"
@@ -239,9 +252,100 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
 
 
 def test_run_workers_keeps_payload_order_in_and_out_of_process():
-    from spatiallm_rgbb.bench.run import run_workers
+    from spatiallm_rgbb.bench.tasks import run_workers
 
     payloads = [-3, 1, -2, 5]
     assert run_workers(abs, payloads, jobs=1) == [3, 1, 2, 5]
     assert run_workers(abs, payloads, jobs=2) == [3, 1, 2, 5]  # spawned processes, results in payload order
     assert run_workers(abs, [], jobs=2) == []
+
+
+# ---------------------------------------------------------------------------------------------- floors, gate, probe
+def test_gate_verdict_needs_every_check():
+    from spatiallm_rgbb.bench.gate import gate_verdict
+
+    cfg = BenchConfig.quick("unused")
+    ok = gate_verdict(0.03, 0.7, 0.4, 0.2, cfg)
+    assert ok["passed"] and all(ok["checks"].values())
+    assert not gate_verdict(0.01, 0.7, 0.4, 0.2, cfg)["passed"]  # reads too little
+    assert not gate_verdict(0.03, 0.5, 0.4, 0.2, cfg)["passed"]  # extents uncorrelated
+    assert not gate_verdict(0.03, 0.7, 0.2, 0.2, cfg)["passed"]  # not above the constant floor
+    assert not gate_verdict(None, 0.7, 0.4, 0.2, cfg)["passed"]
+
+
+def test_extent_correlation_and_room_extent():
+    from spatiallm_rgbb.bench.evaluate import extent_correlation, room_extent
+    from spatiallm_rgbb.layout import Layout
+
+    lay = Layout.from_text("wall_0=Wall(1,1,0,4,1,0,2.5,0.2)\nwall_1=Wall(4,1,0,4,3,0,2.5,0.2)")
+    assert np.allclose(room_extent(lay), [3.0, 2.0]) and room_extent(Layout()) is None
+    true = [np.array([3.0, 4.0]), np.array([5.0, 2.5]), np.array([6.0, 7.0])]
+    assert extent_correlation([(t * 1.1, t) for t in true])["extent_corr"] == pytest.approx(1.0)
+    constant = extent_correlation([(np.array([4.0, 4.0]), t) for t in true])
+    assert constant["extent_corr"] is None and constant["extent_mae_m"] > 0  # a constant answer has no correlation
+
+
+def test_probe_auc_and_ap_match_their_definitions():
+    from spatiallm_rgbb.bench.probe import auc_score, average_precision
+
+    rng = np.random.default_rng(0)
+    y = rng.random(200) < 0.2
+    s = rng.random(200) + 0.5 * y
+    s[:20] = np.round(s[:20], 1)  # some ties
+    pos, neg = s[y], s[~y]
+    brute = np.mean([(p > n) + 0.5 * (p == n) for p in pos for n in neg])
+    assert auc_score(s, y) == pytest.approx(brute)
+    order = np.argsort(-s, kind="mergesort")
+    hits = y[order]
+    ap = np.mean([hits[: i + 1].mean() for i in np.flatnonzero(hits)])
+    assert average_precision(s, y) == pytest.approx(ap)
+    assert auc_score(s, np.zeros(200, bool)) is None and average_precision(s, np.zeros(200, bool)) is None
+    assert auc_score(y.astype(float), y) == pytest.approx(1.0)
+
+
+def test_probe_targets_follow_the_layout_and_tokens_map_back_to_rows():
+    from spatiallm_rgbb.bench.probe import TokenCapture, point_kinds, voxel_targets
+    from spatiallm_rgbb.data import SceneRecord
+    from spatiallm_rgbb.synth import SceneConfig, generate_scene
+
+    scene = generate_scene(3, SceneConfig.tiny())
+    kinds, opening = point_kinds(scene.points, scene.groups, scene.layout)
+    n_walls, n_doors = len(scene.layout.walls), len(scene.layout.doors)
+    inst = scene.instances
+    is_door = (scene.groups == 3) & (inst >= n_walls) & (inst < n_walls + n_doors)
+    assert np.array_equal(kinds == 1, is_door)  # door points: exactly the door instances of the generator
+    assert np.array_equal(opening[scene.groups == 3], inst[scene.groups == 3] - n_walls)
+    assert np.array_equal(kinds == 3, scene.groups == 1)
+    cfg = BenchConfig.quick("unused")
+    rec = SceneRecord("s", scene.points, scene.colors, scene.layout, scene.groups)
+    vox = voxel_targets(rec, cfg)
+    model, tok = build_reference_host("tiny", seed=0, point_overrides={"num_bins": cfg.num_bins})
+    from spatiallm_rgbb.data.preprocess import preprocess_point_cloud
+
+    rows = torch.as_tensor(preprocess_point_cloud(scene.points, scene.colors, groups=scene.groups,
+                                                  num_bins=cfg.num_bins).point_cloud, dtype=torch.float32)
+    assert len(rows) == len(vox["door"]) and vox["door"].any()
+    cap = TokenCapture(model)
+    ids = tok("<|point_start|><|point_pad|><|point_end|>", add_special_tokens=False, return_tensors="pt")["input_ids"]
+    with torch.no_grad():
+        model(input_ids=ids, point_clouds=rows[None, :, :9])
+    tok_of_row = cap.token_of_row(len(rows))
+    stride = 2 ** len(model.point_backbone.stride)
+    cells = torch.div(rows[:, :3].long(), stride, rounding_mode="floor")
+    for t in range(0, cap.tokens.shape[0], 7):  # every row of a token lies in that token's pooled cell
+        assert len(torch.unique(cells[tok_of_row == t], dim=0)) == 1
+    cap.remove()
+    assert not model.point_proj._forward_pre_hooks and not model.point_backbone.enc._forward_hooks
+
+
+def test_target_layout_narrows_the_answer():
+    from spatiallm_rgbb.bench.prepare import target_layout
+    from spatiallm_rgbb.layout import Layout
+
+    text = "wall_0=Wall(1,1,0,4,1,0,2.5,0.2)\ndoor_0=Door(wall_0,2,1,1,0.9,2)\nbbox_0=Bbox(sofa,2,2,0.4,0,1,1,0.8)"
+    lay = Layout.from_text(text)
+    assert len(target_layout(lay, "arch").bboxes) == 0 and len(target_layout(lay, "arch").doors) == 1
+    walls = target_layout(lay, "walls")
+    assert len(walls.walls) == 1 and not walls.doors and not walls.bboxes and len(lay.bboxes) == 1
+    with pytest.raises(ValueError, match="unknown benchmark target"):
+        target_layout(lay, "rooms")

@@ -358,3 +358,52 @@ def test_import_does_not_load_open3d():
             "generate_scene(0, SceneConfig.tiny()); assert 'open3d' not in sys.modules, 'open3d imported'")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
+
+
+# -- scenes that need reading --------------------------------------------------------------------
+def test_invisible_openings_reuse_their_wall_face():
+    """With invisible_openings an opening is its wall's face: same plane, same colour distribution and the same
+    density; only the labels tell them apart (and the layout is unchanged)."""
+    cfg = TINY_EXACT.replace(invisible_openings=True, colour_noise_std=0.0)
+    checked = 0
+    for s in range(8):
+        plain, sc = generate_scene(s, TINY_EXACT), generate_scene(s, cfg)
+        assert sc.layout.to_text() == plain.layout.to_text()
+        assert not any(label_violations(sc.points, sc.groups, sc.instances, sc.layout).values())
+        walls = sc.layout.wall_lookup()
+        for inst_id, (kind, o) in enumerate(instance_table(sc.layout)):
+            if kind not in ("door", "window"):
+                continue
+            w = walls[o.wall_id]
+            pts, cols = sc.points[sc.instances == inst_id].astype(float), sc.colors[sc.instances == inst_id]
+            if len(pts) < 5:
+                continue
+            a = np.array([w.ax, w.ay])
+            d = np.array([w.bx - w.ax, w.by - w.ay]) / w.length
+            off = (pts[:, :2] - a) @ np.array([-d[1], d[0]])
+            assert np.allclose(np.abs(off), w.thickness / 2, atol=1e-4)  # flush with a face: no recess, no reveal
+            wall_cols = sc.colors[(sc.instances == o.wall_id) & (sc.groups == WALL)]
+            for side in np.unique(np.sign(off)):  # each face's opening part has exactly that face's colour
+                assert {tuple(c) for c in cols[np.sign(off) == side]} <= {tuple(c) for c in wall_cols}
+            checked += 1
+    assert checked >= 8
+
+
+def test_room_offset_moves_the_room_away_from_the_shift_origin():
+    cfg = SceneConfig.reading()
+    assert cfg.footprint_size == (2.5, 7.5)
+    starts, sizes = [], []
+    for s in range(12):
+        sc = generate_scene(s, cfg)
+        assert not any(label_violations(sc.points, sc.groups, sc.instances, sc.layout).values())
+        lo = sc.points.min(axis=0)
+        wall_lo = np.min([[w.ax, w.ay] for w in sc.layout.walls] + [[w.bx, w.by] for w in sc.layout.walls], axis=0)
+        starts.append(wall_lo - lo[:2])  # where the walls start after SpatialLM's positive shift
+        sizes.append(np.ptp([[w.ax, w.ay] for w in sc.layout.walls], axis=0))
+        outside = (sc.groups == OTHER) & ((sc.points[:, 0] < wall_lo[0] - 0.3) | (sc.points[:, 1] < wall_lo[1] - 0.3))
+        assert np.all(np.abs(sc.points[outside, 2]) < 0.05)  # the outside ground is a floor-level strip
+    starts = np.array(starts)
+    assert starts.max() > 1.0 and np.ptp(starts[:, 0]) > 0.8 and np.ptp(starts[:, 1]) > 0.8
+    assert np.ptp(np.array(sizes)) > 2.0  # wide room sizes
+    plain = generate_scene(0, TINY)
+    assert np.array_equal(plain.points, generate_scene(0, TINY.replace(room_offset=(0.0, 0.0))).points)

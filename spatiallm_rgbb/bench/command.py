@@ -12,6 +12,7 @@ layout), ``labels/<id>.npy`` (per-point group ids 0 other, 1 furniture, 2 wall, 
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
 import sys
 from typing import List, Optional
@@ -51,7 +52,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch threads per process (default 1)")
     p.add_argument("--lr", type=float, default=None, help="learning rate (every variant)")
     p.add_argument("--no-controls", action="store_true", help="skip the inference-only controls")
+    p.add_argument("--target", choices=("all", "arch", "walls"), default=None,
+                   help="answer target: all (walls, doors, windows, boxes), arch (no boxes) or walls (walls only)")
+    p.add_argument("--scene_preset", choices=("tiny", "default", "reading"), default=None,
+                   help="scene generator preset (reading: wide rooms at a random offset after the shift)")
+    p.add_argument("--scene_overrides", type=_json_object, default=None, metavar="JSON",
+                   help='SceneConfig overrides as a JSON object, e.g. {"invisible_openings": true}')
+    p.add_argument("--point_overrides", type=_json_object, default=None, metavar="JSON",
+                   help='point encoder overrides as a JSON object, e.g. {"stride": [2, 2, 2]}')
+    p.add_argument("--pretrain_lr", type=float, default=None, help="peak learning rate of the host pretraining")
+    p.add_argument("--probe", action="store_true",
+                   help="also run the mechanism probe (per-token door / window / furniture read-out, no LLM)")
+    p.add_argument("--probe_steps", type=int, default=None, help="training steps of each probe read-out")
+    p.add_argument("--probe_seeds", type=int, nargs="+", default=None, help="seeds of the probe")
+    p.add_argument("--require_gate", action="store_true",
+                   help="skip the LLM ablation when the pretrained raw host fails the reading gate")
     p.add_argument("--report-only", action="store_true", help="rebuild the report from finished tasks, train nothing")
+
+
+def _json_object(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r} ({exc})") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {type(value).__name__}: {text!r}")
+    return value
 
 
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
@@ -60,7 +86,9 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     for arg, name in (("data", "data_dir"), ("scenes", "n_scenes"), ("steps", "steps"), ("pretrain_steps", "pretrain_steps"),
                       ("batch_size", "batch_size"),
                       ("num_bins", "num_bins"), ("max_test_scenes", "max_test_scenes"),
-                      ("max_new_tokens", "max_new_tokens"), ("jobs", "jobs"), ("threads", "threads")):
+                      ("max_new_tokens", "max_new_tokens"), ("jobs", "jobs"), ("threads", "threads"),
+                      ("target", "target"), ("scene_preset", "scene_preset"), ("point_overrides", "point_overrides"),
+                      ("pretrain_lr", "pretrain_learning_rate"), ("probe_steps", "probe_steps")):
         value = getattr(args, arg, None)
         if value is not None:
             changes[name] = value
@@ -70,6 +98,13 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         changes["run_controls"] = False
     if args.seeds is not None:
         changes["seeds"] = tuple(args.seeds)
+    if getattr(args, "probe_seeds", None) is not None:
+        changes["probe_seeds"] = tuple(args.probe_seeds)
+    if getattr(args, "scene_overrides", None) is not None:
+        changes["scene_overrides"] = args.scene_overrides
+    for flag in ("probe", "require_gate"):
+        if getattr(args, flag, False):
+            changes[flag] = True
     if args.variants is not None:
         changes["variants"] = tuple(args.variants)
     if args.quick:
@@ -79,7 +114,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark (or rebuild its report); 0 when every task finished, 1 otherwise."""
-    from .run import run_bench
+    from .run import rebuild_report, run_bench
 
     try:
         cfg = config_from_args(args)
@@ -92,8 +127,6 @@ def run(args: argparse.Namespace) -> int:
     else:  # called through the package CLI: sys.argv holds the whole command line
         command = "spatiallm-rgbb " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     if args.report_only:
-        from .run import rebuild_report
-
         try:
             paths = rebuild_report(cfg, command=command.strip())
         except (FileNotFoundError, ValueError) as exc:
@@ -103,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     try:
         bench = run_bench(cfg, command=command.strip())
-    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+    except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     failed = [t for t in bench["tasks"] if t.get("status") != "ok"]

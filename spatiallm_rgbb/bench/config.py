@@ -37,10 +37,12 @@ class BenchConfig:
     Data:
         data_dir: the scene folder (``pcd/``, ``layout/``, ``labels/``, ``split.csv``, ``metadata.csv``); None
             means ``<out_dir>/data``, generated when missing.
-        n_scenes, data_seed, scene_preset ("tiny" or "default"), scene_overrides: the generator call
+        n_scenes, data_seed, scene_preset ("tiny", "default" or "reading"), scene_overrides: the generator call
             (``write_dataset(data_dir, n_scenes, data_seed, SceneConfig.<preset>().replace(**overrides))``).
         split: (train, val, test) fractions; val is written but unused (no model selection, no tuning).
         max_train_scenes / max_test_scenes: use only the first scenes of a split (None: all).
+        target: the answer: "all" (walls, doors, windows, boxes), "arch" (walls, doors, windows; SpatialLM's
+            ``arch`` prompt) or "walls" (walls only, ``arch`` prompt); shorter answers are learned sooner.
     Host:
         num_bins: the host's ``num_bins``: point grid 32 m / num_bins and the layout bins (coarse on purpose: fewer
             point tokens and shorter answers; 320 -> 0.1 m).
@@ -64,6 +66,12 @@ class BenchConfig:
         control_seeds: how many of the benchmark seeds (the first ones) of those variants get the controls.
         perturb_fraction: share of points re-coloured by the colour-perturbation control.
         intensities: the intensity sweep (1.0 is the plain evaluation and is not repeated).
+    Reading gate (:mod:`.gate`) and probe (:mod:`.probe`):
+        gate_wall_gap, gate_extent_corr: the gate's thresholds (wall-line gap in nats / token, room-extent
+            correlation); the gate also needs corrected wall F1@0.25 above the constant-answer floor.
+        require_gate: skip every LLM variant when the pretrained raw host fails the gate (the report says so).
+        probe: run the mechanism probe (per-token door / window / furniture read-out on encoder tokens).
+        probe_steps, probe_seeds, probe_learning_rate, probe_train_scenes, probe_test_scenes: its budget.
     Execution:
         out_dir: results folder; per task ``runs/<variant>/seed<k>/result.json`` (finished tasks are reused when
             the config fingerprint matches).
@@ -80,6 +88,7 @@ class BenchConfig:
     split: Tuple[float, float, float] = (0.75, 0.05, 0.2)
     max_train_scenes: Optional[int] = None
     max_test_scenes: Optional[int] = 24
+    target: str = "all"
 
     num_bins: int = 320
     llm_overrides: Dict[str, Any] = field(default_factory=lambda: dict(REAL_LLM))
@@ -105,14 +114,27 @@ class BenchConfig:
     perturb_fraction: float = DEFAULT_PERTURB_FRACTION
     intensities: Tuple[float, ...] = DEFAULT_INTENSITIES
 
+    gate_wall_gap: float = 0.02
+    gate_extent_corr: float = 0.6
+    require_gate: bool = False
+    probe: bool = False
+    probe_steps: int = 300
+    probe_seeds: Tuple[int, ...] = (0, 1, 2)
+    probe_learning_rate: float = 3e-3
+    probe_train_scenes: int = 60
+    probe_test_scenes: int = 30
+
     variants: Optional[Tuple[str, ...]] = None
     jobs: int = 1
     threads: int = 1
     preset: str = "custom"
 
     def __post_init__(self) -> None:
-        if self.scene_preset not in ("tiny", "default"):
-            raise ValueError(f"scene_preset must be 'tiny' or 'default', got {self.scene_preset!r}")
+        if self.target not in ("all", "arch", "walls"):
+            raise ValueError(f"BenchConfig.target must be 'all', 'arch' or 'walls', got {self.target!r}")
+        self.probe_seeds = tuple(int(s) for s in self.probe_seeds)
+        if self.scene_preset not in ("tiny", "default", "reading"):
+            raise ValueError(f"scene_preset must be 'tiny', 'default' or 'reading', got {self.scene_preset!r}")
         if int(self.pretrain_steps) < 0:
             raise ValueError(f"BenchConfig.pretrain_steps must be >= 0, got {self.pretrain_steps!r}")
         if not self.pretrain_learning_rate > 0:
@@ -159,6 +181,7 @@ class BenchConfig:
 
     PRETRAIN_FIELDS = (
         "data_dir", "n_scenes", "data_seed", "scene_preset", "scene_overrides", "split", "max_train_scenes", "num_bins",
+        "target",
         "llm_overrides", "point_overrides", "batch_size", "warmup_steps", "weight_decay", "max_grad_norm",
         "pretrain_steps", "pretrain_learning_rate", "pretrain_seed",
     )
@@ -168,10 +191,22 @@ class BenchConfig:
         d = {k: v for k, v in self.to_dict().items() if k in self.PRETRAIN_FIELDS}
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
+    PROBE_FIELDS = (
+        "data_dir", "n_scenes", "data_seed", "scene_preset", "scene_overrides", "split", "num_bins", "llm_overrides",
+        "point_overrides", "probe_steps", "probe_seeds", "probe_learning_rate", "probe_train_scenes",
+        "probe_test_scenes",
+    )
+
+    def probe_fingerprint(self) -> str:
+        """A hash of what changes the probe (data, host size, the probe's budget)."""
+        d = {k: v for k, v in self.to_dict().items() if k in self.PROBE_FIELDS}
+        return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
     def fingerprint(self) -> str:
         """A hash of everything that changes a task's result (not out_dir, variants, jobs, threads)."""
         d = self.to_dict()
-        for k in ("out_dir", "variants", "jobs", "threads", "preset"):
+        for k in ("out_dir", "variants", "jobs", "threads", "preset", "probe", "probe_steps", "probe_seeds",
+                  "probe_learning_rate", "probe_train_scenes", "probe_test_scenes", "require_gate"):
             d.pop(k, None)
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 

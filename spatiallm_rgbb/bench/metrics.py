@@ -10,8 +10,11 @@ Keys (all floats in [0, 1] or None when the evaluated scenes hold nothing of tha
   Q1, share matched at 2D IoU 0.5), ``cluttered_box_f1@0.25`` (scenes with furniture count >= Q3),
   ``lowsupport_box_f1@0.25`` (scenes with point count <= Q1);
 * ``valid_line_rate``: share of generated non-empty lines that parse as layout entities (added by the runner);
-* ``nll_wall`` / ``nll_opening`` / ``nll_box`` / ``nll_all``: teacher-forced held-out next-token loss (nats per
-  token) of the ground-truth answer, per kind of layout line (added by the runner; lower is better).
+* ``nll_wall`` / ``nll_opening`` / ``nll_door`` / ``nll_box`` / ``nll_all``: teacher-forced held-out next-token
+  loss (nats per token) of the ground-truth answer, per kind of layout line (added by the runner; lower is better);
+  ``<key>_other_scene``: the same with another test scene's points (the gap says how much a model reads its points);
+* ``corr_<key>``: the F1 / miss columns evaluated with ``corrected_distance`` and ``corrected_box_z`` (the official
+  plane test is signed, so a parallel wall on one side matches at any distance: a prior scores high there).
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ SLICE_METRICS: Tuple[Tuple[str, str], ...] = (
 NLL_METRICS: Tuple[Tuple[str, str], ...] = (
     ("nll_wall", "NLL wall lines"),
     ("nll_opening", "NLL door/window lines"),
+    ("nll_door", "NLL door lines"),
     ("nll_box", "NLL box lines"),
     ("nll_all", "NLL all"),
 )
@@ -52,14 +56,23 @@ NLL_METRICS: Tuple[Tuple[str, str], ...] = (
 READING_METRICS: Tuple[Tuple[str, str], ...] = (
     ("nll_wall_other_scene", "NLL wall, other scene's points"),
     ("nll_opening_other_scene", "NLL door/window, other scene's points"),
+    ("nll_door_other_scene", "NLL door, other scene's points"),
     ("nll_box_other_scene", "NLL box, other scene's points"),
     ("nll_all_other_scene", "NLL all, other scene's points"),
 )
+CORRECTED_PREFIX = "corr_"
+# the corrected-protocol columns (corrected_distance + corrected_box_z), beside the official ones in every table
+CORRECTED_METRICS: Tuple[Tuple[str, str], ...] = tuple(
+    (CORRECTED_PREFIX + k, label.replace("F1", "F1c").replace("Miss", "Missc")) for k, label in METRICS
+)
 # metrics where lower is better
 LOWER_IS_BETTER = frozenset({"layout_miss@0.25", "opening_miss@0.25", "box_miss@0.25", "nll_wall", "nll_opening",
-                             "nll_box", "nll_all"})
-HEADLINE_METRICS = ("layout_f1@0.25", "layout_f1@0.5", "box_f1@0.25", "box_f1@0.5", "opening_miss@0.25",
-                    "nll_opening", "nll_box")
+                             "nll_door", "nll_box", "nll_all"}
+                            | {CORRECTED_PREFIX + k for k in ("layout_miss@0.25", "opening_miss@0.25", "box_miss@0.25")})
+# the comparisons of the honesty section: corrected F1 first (the constant-answer floor maxes out the official
+# wall / layout F1), then the miss rates and the door-line loss
+HEADLINE_METRICS = ("corr_wall_f1@0.25", "corr_door_f1@0.25", "corr_window_f1@0.25", "corr_layout_f1@0.25",
+                    "corr_box_f1@0.25", "corr_opening_miss@0.25", "nll_door", "nll_opening", "nll_box")
 
 
 def _get(d: Mapping[str, Any], *path: str) -> Optional[float]:

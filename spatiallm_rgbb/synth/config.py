@@ -57,6 +57,9 @@ class SceneConfig:
         door_leaf_prob: probability that a door has a closed leaf (else an empty doorway).
         door_recess: how far (m) the leaf sits inside the hole behind the wall face.
         window_pane_density: density factor of the sparse window pane relative to other surfaces.
+        invisible_openings: doors and windows geometrically invisible: no reveals, leaf, pane or threshold; the
+            opening is sampled flush with each sampled face of its wall, with that face's surface (colour and
+            density), so only the labels (the code) tell it from the wall.
 
     Furniture:
         groups_per_room: (min, max) arrangements tried per room.
@@ -78,6 +81,10 @@ class SceneConfig:
         occluder_keep: fraction of points kept inside an occluder blob.
         colour_noise_std: per-point Gaussian colour noise (0-255 units).
         max_points: if set, a uniform random subset of at most this many points is kept.
+        room_offset: (min, max) width (m) of a sparse outside ground strip (group other) on the low x and low y
+            sides of the scene, drawn per side; (0, 0): none. After SpatialLM's positive shift the room then
+            starts at a random offset instead of always at the origin, so a prior cannot place its walls.
+        outside_ground_density: density factor of that strip relative to other surfaces.
     """
 
     footprint_size: Range = (3.5, 7.0)
@@ -103,6 +110,7 @@ class SceneConfig:
     door_leaf_prob: float = 0.85
     door_recess: Range = (0.02, 0.06)
     window_pane_density: float = 0.3
+    invisible_openings: bool = False
 
     groups_per_room: Tuple[int, int] = (2, 5)
     clutter_prob: float = 0.5
@@ -122,11 +130,13 @@ class SceneConfig:
     occluder_keep: float = 0.1
     colour_noise_std: float = 6.0
     max_points: int | None = None
+    room_offset: Range = (0.0, 0.0)
+    outside_ground_density: float = 0.15
 
     def __post_init__(self) -> None:
         for name in ("footprint_size", "wall_height", "exterior_thickness", "interior_thickness",
                      "door_width", "door_height", "window_width", "window_height", "window_sill",
-                     "door_recess", "small_hole_radius", "occluder_radius"):
+                     "door_recess", "small_hole_radius", "occluder_radius", "room_offset"):
             _check_range(name, getattr(self, name), lo=0.0)
         for name in ("windows_per_room", "groups_per_room", "small_holes", "occluders"):
             _check_range(name, getattr(self, name), lo=0)
@@ -158,7 +168,8 @@ class SceneConfig:
         for name in ("points_per_m2",):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"SceneConfig.{name}: expected a positive number, got {getattr(self, name)!r}")
-        for name in ("noise_std", "surface_density_jitter", "colour_noise_std", "yaw_jitter", "window_pane_density"):
+        for name in ("noise_std", "surface_density_jitter", "colour_noise_std", "yaw_jitter", "window_pane_density",
+                     "outside_ground_density"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"SceneConfig.{name}: expected a number >= 0, got {getattr(self, name)!r}")
         if int(self.placement_tries) < 1:
@@ -189,6 +200,13 @@ class SceneConfig:
             occluders=(0, 2),
             placement_tries=25,
         )
+
+    @classmethod
+    def reading(cls) -> "SceneConfig":
+        """The ``tiny`` room made to need reading: wide room sizes (sides 2.5-7.5 m) at a random offset after the
+        positive shift (0-2.5 m of sparse outside ground), so no prior can place the walls; one furniture
+        arrangement at most."""
+        return cls.tiny().replace(footprint_size=(2.5, 7.5), room_offset=(0.0, 2.5), groups_per_room=(0, 1))
 
     def replace(self, **changes: Any) -> "SceneConfig":
         """A copy with some fields changed (validated again)."""

@@ -160,6 +160,16 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
         base = _v3(w.a) + d * u0 + np.array([0.0, 0.0, o.bottom])
         depth = n * (n_hi - n_lo)
         up = np.array([0.0, 0.0, o.height])
+        if cfg.invisible_openings:  # flush with every sampled face, its surface (colour, density): only labels differ
+            for side in (1, -1):
+                if (o.wall, side) in face_surface:
+                    F.add(base + n * side * t2, d * o.width, up, group=OPENING, inst=inst, surf=face_surface[(o.wall, side)],
+                          tag=_OPENING)
+            c = o.center(walls)
+            holes_c.append(c)
+            holes_h.append([o.width / 2, t2 + 0.02, o.height / 2])
+            holes_y.append(w.yaw)
+            continue
         for du in (0.0, o.width):  # jambs
             F.add(base + d * du + n * n_lo, depth, up, group=OPENING, inst=inst, surf=reveal_sid, tag=_OPENING)
         F.add(base + up + n * n_lo, d * o.width, depth, group=OPENING, inst=inst, surf=reveal_sid, tag=_OPENING)
@@ -210,6 +220,13 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
             extra_pts.append(p)
             for lst, val in ((extra_surf, sid), (extra_tag, tag), (extra_group, OTHER), (extra_inst, -1), (extra_owner, -1)):
                 lst.append(np.full(len(p), val, dtype=np.int64))
+    if cfg.room_offset[1] > 0:  # sparse outside ground on the low x / y sides: the room is not at the shift origin
+        ground_sid = F.new_surface()
+        p = _outside_ground(np.concatenate(extra_pts), rng, cfg, F.base * F.surface_jitter[ground_sid])
+        extra_pts.append(p)
+        for lst, val in ((extra_surf, ground_sid), (extra_tag, _FLOOR), (extra_group, OTHER), (extra_inst, -1),
+                         (extra_owner, -1)):
+            lst.append(np.full(len(p), val, dtype=np.int64))
     pts = np.concatenate(extra_pts)
     surf, tag = np.concatenate(extra_surf), np.concatenate(extra_tag)
     group, inst, owner = np.concatenate(extra_group), np.concatenate(extra_inst), np.concatenate(extra_owner)
@@ -261,6 +278,22 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
     col = base_colours[surf[sel]] + rng.normal(0.0, cfg.colour_noise_std, size=(len(sel), 3))
     colors = np.clip(np.rint(col), 0, 255).astype(np.uint8)
     return SampledCloud(pts.astype(np.float32), colors, group[sel].astype(np.int64), inst[sel].astype(np.int64), factor)
+
+
+def _outside_ground(pts: np.ndarray, rng: np.random.Generator, cfg: SceneConfig, density: float) -> np.ndarray:
+    """Points (M, 3) of an L-shaped ground strip at z = 0 outside the scene's bounding box on its low x and low y
+    sides, each ``cfg.room_offset`` metres wide (drawn per side), at ``cfg.outside_ground_density`` x ``density``."""
+    from shapely.geometry import box
+    from shapely.ops import unary_union
+
+    x0, y0 = pts[:, 0].min() - 0.02, pts[:, 1].min() - 0.02
+    x1, y1 = pts[:, 0].max(), pts[:, 1].max()
+    dx, dy = (float(rng.uniform(*cfg.room_offset)) for _ in range(2))
+    parts = [box(x0 - dx, y0 - dy, x1, y0), box(x0 - dx, y0 - dy, x0, y1)]
+    strip = unary_union([p for p in parts if p.area > 1e-6])
+    if strip.is_empty:
+        return np.zeros((0, 3))
+    return sample_polygon(strip, 0.0, density * cfg.outside_ground_density, rng)
 
 
 def _room_beside(plan: FloorPlan, o) -> int:

@@ -26,7 +26,8 @@ class Scene:
 
     Attributes:
         seed: the seed it was generated from.
-        points: (N, 3) float32 xyz in metres (z up, floor at z = 0, all coordinates > 0).
+        points: (N, 3) float32 xyz in metres (z up, floor at z = 0; all coordinates > 0 unless
+            ``SceneConfig.room_offset`` adds outside ground below the room's low x / y).
         colors: (N, 3) uint8 RGB.
         groups: (N,) int64 group ids (0 other, 1 furniture, 2 wall, 3 opening; ``spatiallm_rgbb.codes``).
         instances: (N,) int64 instance ids, -1 for none (floor, ceiling). Instance ids follow the layout

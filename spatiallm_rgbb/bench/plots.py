@@ -1,0 +1,90 @@
+"""Benchmark plots: a bar chart per metric (mean ± seed std) and the control-strength curve (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Mapping, Optional, Sequence
+
+from .stats import LABELS
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_metric_bars(rows: Mapping[str, Mapping], metric: str, path: Path) -> Optional[str]:
+    """One bar per row (mean, error bar = seed std), for one metric."""
+    keys = [k for k in rows if rows[k]["metrics"][metric]["mean"] is not None]
+    if not keys:
+        return None
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.55 * len(keys) + 2), 4.2))
+    means = [rows[k]["metrics"][metric]["mean"] for k in keys]
+    errs = [rows[k]["metrics"][metric]["std"] or 0.0 for k in keys]
+    colors = ["#bbbbbb" if rows[k]["variant"].startswith("floor_") else
+              "#888888" if rows[k]["variant"] in ("raw", "utonia_raw") else
+              ("#d62728" if "@" in k else "#1f77b4") for k in keys]
+    ax.bar(range(len(keys)), means, yerr=errs, color=colors, capsize=3)
+    ax.set_xticks(range(len(keys)))
+    ax.set_xticklabels(keys, rotation=45, ha="right", fontsize=8)
+    ax.set_ylabel(LABELS.get(metric, metric))
+    top = max(m + e for m, e in zip(means, errs))
+    if metric.startswith("nll_"):  # losses: zoom on the range the rows span
+        low = min(m - e for m, e in zip(means, errs))
+        pad = max(0.02, 0.15 * (top - low))
+        ax.set_ylim(max(0.0, low - pad), top + pad)
+    else:
+        ax.set_ylim(0, max(1e-3, min(1.05, top * 1.15 + 0.02)))
+    ax.set_title(f"{LABELS.get(metric, metric)} (mean ± seed std; light grey floors, grey raw, red controls)", fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def plot_control_curve(rows: Mapping[str, Mapping], path: Path,
+                       metrics: Sequence[str] = ("layout_f1@0.25", "layout_f1@0.5", "box_f1@0.25", "box_f1@0.5"),
+                       losses: Sequence[str] = ("nll_wall", "nll_opening", "nll_box")) -> Optional[str]:
+    """Left: F1 against code intensity (1.0 = the full model's plain evaluation); right: the teacher-forced loss
+    per kind of line. The raw-input model is the dashed reference in both."""
+    pts = [(1.0, "full")] + [(float(k.rsplit("_", 1)[1]), k) for k in rows if k.startswith("full@intensity_")]
+    if "full" not in rows or len(pts) < 2:
+        return None
+    pts.sort()
+    xs = [x for x, _ in pts]
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, names, ylabel in ((axes[0], metrics, "F1 (mean ± seed std)"),
+                              (axes[1], losses, "held-out NLL, nats / token (lower is better)")):
+        tops = [0.05]
+        for m in names:
+            ys = [rows[k]["metrics"][m]["mean"] for _, k in pts]
+            es = [rows[k]["metrics"][m]["std"] or 0.0 for _, k in pts]
+            if all(y is None for y in ys):
+                continue
+            ys = [math.nan if y is None else y for y in ys]
+            line = ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=LABELS[m])
+            tops += [y + e for y, e in zip(ys, es) if not math.isnan(y)]
+            if "raw" in rows and rows["raw"]["metrics"][m]["mean"] is not None:
+                ref = rows["raw"]["metrics"][m]["mean"]
+                ax.axhline(ref, ls="--", lw=1, color=line[0].get_color(), alpha=0.6)
+                tops.append(ref)
+        if names is metrics:
+            ax.set_ylim(0, min(1.05, max(tops) * 1.15))
+        ax.set_xlabel("code intensity at inference (trained at 1.0)")
+        ax.set_ylabel(ylabel)
+        ax.set_xticks(xs)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Control strength, no retraining (dashed: raw-input model)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
