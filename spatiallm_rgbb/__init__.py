@@ -24,8 +24,9 @@ from .codes import (
     validate_codes,
 )
 from .config import RGBBConfig
+from .containers import find_wrapped_host, is_wrapped
 from .parameters import count_plugin_parameters, parameter_breakdown, print_trainable_parameters
-from .wrap import get_plugin, is_wrapped, last_loss_terms, unwrap, wrap
+from .wrap import get_plugin, last_loss_terms, unwrap, wrap
 
 __all__ = [
     "FOREGROUND_NAMES",
@@ -40,6 +41,7 @@ __all__ = [
     "append_groups",
     "codes_to_groups",
     "count_plugin_parameters",
+    "find_wrapped_host",
     "get_plugin",
     "groups_to_codes",
     "is_wrapped",

@@ -1,36 +1,91 @@
 """Adapter artefacts, ``save_pretrained``-style: ``rgbb_config.json`` beside ``rgbb_adapter.safetensors``.
 
-The JSON holds the ``RGBBConfig`` and the widths the weights were made for (base input channels, stem width,
-token width, backbone adapter), so loading into a host they do not fit fails with a message naming both widths.
-With ``include_projector=True`` the projector's weights travel too (keys prefixed ``projector.``), which is what
-a LoRA or projector-only fine-tune needs to be restored.
+Format 1 (``format_version: 1``; every file written so far):
+
+- ``rgbb_config.json``: ``format_version`` (int), ``spatiallm_rgbb_version`` (str), ``rgbb_config`` (the
+  :class:`RGBBConfig` fields), ``backbone_adapter`` (the backbone adapter name that was in use), the widths the
+  weights were made for (``base_in_channels``, ``stem_width``, ``token_width``) and ``includes_projector``;
+- ``rgbb_adapter.safetensors``: float32 tensors ``code_stem.weight`` and, with the shift on,
+  ``shift.deltas.*``, ``shift.router.*``, ``shift.ratio_head.*``; with ``include_projector=True`` also the
+  projector's weights under ``projector.*``;
+- ``README.md``: a short model card (what host, which config, how to load); not read back.
+
+The pair is written into a temporary sibling folder and swapped in atomically
+(:func:`spatiallm_rgbb.atomic_io.atomic_directory`): after a kill at any moment the folder holds the complete old
+adapter or the complete new one. Reading is strict: missing, unknown or wrong-typed fields, NaN / inf or integer
+tensors and unreadable files raise a ``ValueError`` naming the file and the field.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Union
+from typing import Any, Dict, Union
 
 import torch
 from torch import nn
 
+from . import __version__
+from .atomic_io import atomic_directory, recover_directory
 from .config import RGBBConfig
+from .containers import find_wrapped_host
+from .module import PLUGIN_ATTR
+from .plugin_state import PROJECTOR_PREFIX, WIDTH_KEYS, check_tensors, load_plugin_state
+
+__all__ = [
+    "CONFIG_NAME", "FORMAT_VERSION", "MODEL_CARD_NAME", "PROJECTOR_PREFIX", "SavedAdapter", "WEIGHTS_NAME",
+    "read_adapter", "resolve_adapter_path", "save_adapter",
+]
 
 CONFIG_NAME = "rgbb_config.json"
 WEIGHTS_NAME = "rgbb_adapter.safetensors"
+MODEL_CARD_NAME = "README.md"
 FORMAT_VERSION = 1
-PROJECTOR_PREFIX = "projector."
+_CARD_MARK = "<!-- written by spatiallm_rgbb.save_adapter -->"
+_META_FIELDS = ("format_version", "spatiallm_rgbb_version", "rgbb_config", "backbone_adapter", "base_in_channels",
+                "stem_width", "token_width", "includes_projector")
+_REQUIRED_META = tuple(k for k in _META_FIELDS if k != "spatiallm_rgbb_version")
+_HUB_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
+PathLike = Union[str, os.PathLike]
 
 
-def save_adapter(model: nn.Module, directory: Union[str, os.PathLike], include_projector: bool = False) -> Path:
-    """Write the adapter of a wrapped model to ``directory`` (created if missing).
+def _model_card(meta: Dict[str, Any]) -> str:
+    cfg = meta["rgbb_config"]
+    rows = "\n".join(f"| `{k}` | `{json.dumps(v)}` |" for k, v in sorted(cfg.items()))
+    return f"""{_CARD_MARK}
+# RGBB adapter (spatiallm-rgbb {meta['spatiallm_rgbb_version']})
+
+Coarse semantic (RGBB) injection for a SpatialLM-style point-LLM: the stem's 3 code columns and
+{'the routed semantic shift' if cfg['use_shift'] else 'no semantic shift'}{' plus the projector weights' if meta['includes_projector'] else ''}.
+
+- backbone adapter: `{meta['backbone_adapter']}`
+- host widths: base input channels {meta['base_in_channels']}, stem width {meta['stem_width']}, token width {meta['token_width']}
+- files: `{CONFIG_NAME}` (format {meta['format_version']}), `{WEIGHTS_NAME}`
+
+## Load
+
+```python
+import spatiallm_rgbb
+model = spatiallm_rgbb.wrap(model, adapter="path/to/this/folder")  # or a Hub id "org/name"
+```
+
+## Config
+
+| field | value |
+|---|---|
+{rows}
+"""
+
+
+def save_adapter(model: nn.Module, directory: PathLike, include_projector: bool = False) -> Path:
+    """Write the adapter of a wrapped model to ``directory`` (created, with its parents, if missing), atomically.
 
     Args:
         model: a model wrapped with :func:`spatiallm_rgbb.wrap` (PEFT / DDP containers are looked through).
-        directory: output folder.
+        directory: output folder; other files in it are kept.
         include_projector: also save the host's projector weights.
 
     Returns:
@@ -38,14 +93,15 @@ def save_adapter(model: nn.Module, directory: Union[str, os.PathLike], include_p
     """
     from safetensors.torch import save_file
 
-    from . import __version__
-    from .wrap import _unwrap_containers, get_plugin, is_wrapped
-
-    plugin = get_plugin(model)
-    host = next(m for m in _unwrap_containers(model) if is_wrapped(m))
+    if not isinstance(include_projector, bool):
+        raise TypeError(f"include_projector must be True or False, got {type(include_projector).__name__}")
+    host = find_wrapped_host(model)
+    plugin = getattr(host, PLUGIN_ATTR)
     out = Path(directory)
-    out.mkdir(parents=True, exist_ok=True)
-    tensors: Dict[str, torch.Tensor] = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in plugin.state_dict().items()}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tensors: Dict[str, torch.Tensor] = {
+        k: v.detach().to("cpu", torch.float32).contiguous() for k, v in plugin.state_dict().items()
+    }
     if include_projector:
         projector = getattr(host, plugin.config.projector_attr)
         for k, v in projector.state_dict().items():
@@ -58,75 +114,125 @@ def save_adapter(model: nn.Module, directory: Union[str, os.PathLike], include_p
         "base_in_channels": plugin.base_in_channels,
         "stem_width": plugin.stem_width,
         "token_width": plugin.token_width,
-        "includes_projector": bool(include_projector),
+        "includes_projector": include_projector,
     }
-    save_file(tensors, str(out / WEIGHTS_NAME), metadata={"format": "pt", "spatiallm_rgbb": str(FORMAT_VERSION)})
-    (out / CONFIG_NAME).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    card = out / MODEL_CARD_NAME
+    keep_card = card.is_file() and not card.read_text(errors="replace").startswith(_CARD_MARK)  # the user's own
+    with atomic_directory(out) as tmp:
+        save_file(tensors, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "spatiallm_rgbb": str(FORMAT_VERSION)})
+        (tmp / CONFIG_NAME).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        if not keep_card:
+            (tmp / MODEL_CARD_NAME).write_text(_model_card(meta))
     return out
 
 
 @dataclass
 class SavedAdapter:
-    """A saved adapter read from disk (see :func:`read_adapter`)."""
+    """A saved adapter read (and validated) from disk by :func:`read_adapter`."""
 
     directory: Path
     meta: dict
     tensors: Dict[str, torch.Tensor]
-
-    @property
-    def config(self) -> RGBBConfig:
-        return RGBBConfig.from_dict(self.meta["rgbb_config"])
+    config: RGBBConfig
 
     def load_into(self, model: nn.Module, plugin: nn.Module) -> None:
-        """Check the widths against the freshly attached plugin, then load the weights (strictly)."""
-        for key in ("base_in_channels", "stem_width", "token_width"):
-            saved, here = int(self.meta[key]), int(getattr(plugin, key))
-            if saved != here:
-                raise ValueError(
-                    f"the adapter in {self.directory} was saved for {key.replace('_', ' ')} {saved}, but this host has "
-                    f"{here}; it cannot be loaded into a host of another width"
-                )
-        own = {k: v for k, v in self.tensors.items() if not k.startswith(PROJECTOR_PREFIX)}
-        expected = plugin.state_dict()
-        missing = sorted(set(expected) - set(own))
-        unexpected = sorted(set(own) - set(expected))
-        if missing or unexpected:
+        """Check the backbone adapter and widths against the freshly attached plugin, then load the weights
+        (strictly, see :func:`spatiallm_rgbb.plugin_state.load_plugin_state`)."""
+        if self.meta["backbone_adapter"] != plugin.adapter_name:
             raise ValueError(
-                f"the adapter weights in {self.directory / WEIGHTS_NAME} do not match its config: "
-                f"missing {missing}, unexpected {unexpected}"
+                f"the adapter in {self.directory} was saved with backbone adapter {self.meta['backbone_adapter']!r}, "
+                f"but this host's encoder uses {plugin.adapter_name!r}; set RGBBConfig(backbone_adapter=...) or load "
+                "it into a host with the same encoder family"
             )
-        for k, v in own.items():
-            if tuple(v.shape) != tuple(expected[k].shape):
-                raise ValueError(f"{k}: saved shape {tuple(v.shape)} but the adapter expects {tuple(expected[k].shape)}")
-        plugin.load_state_dict(own, strict=True)
-        projector_sd = {k[len(PROJECTOR_PREFIX):]: v for k, v in self.tensors.items() if k.startswith(PROJECTOR_PREFIX)}
-        if projector_sd:
-            projector = getattr(model, plugin.config.projector_attr)
-            current = projector.state_dict()
-            for k, v in projector_sd.items():
-                if k not in current or tuple(current[k].shape) != tuple(v.shape):
-                    raise ValueError(
-                        f"saved projector weight {k} of shape {tuple(v.shape)} does not fit the host's projector "
-                        f"({tuple(current[k].shape) if k in current else 'no such key'})"
-                    )
-            projector.load_state_dict({k: v.to(current[k].dtype) for k, v in projector_sd.items()}, strict=True)
+        load_plugin_state(
+            model, plugin, self.tensors, source=str(self.directory / WEIGHTS_NAME),
+            widths={k: self.meta[k] for k in WIDTH_KEYS}, strict=True,
+        )
 
 
-def read_adapter(directory: Union[str, os.PathLike]) -> SavedAdapter:
-    """Read ``rgbb_config.json`` and ``rgbb_adapter.safetensors`` from ``directory``."""
+def resolve_adapter_path(adapter: PathLike) -> Path:
+    """A local adapter folder, or a Hub id ``org/name`` resolved through ``huggingface_hub.snapshot_download``
+    (which serves the local HF cache when ``HF_HUB_OFFLINE=1``)."""
+    if isinstance(adapter, (bytes, bytearray)) or not isinstance(adapter, (str, os.PathLike)):
+        raise TypeError(f"adapter must be a folder path or a Hub id 'org/name', got {type(adapter).__name__}")
+    path = Path(adapter)
+    if path.exists() or not _HUB_ID.match(str(adapter)):
+        return path
+    try:
+        from huggingface_hub import snapshot_download
+    except ImportError as err:  # pragma: no cover - transformers depends on huggingface_hub
+        raise FileNotFoundError(f"{adapter} is no local folder, and huggingface_hub is not installed to fetch it") from err
+    try:
+        return Path(snapshot_download(str(adapter), allow_patterns=[CONFIG_NAME, WEIGHTS_NAME, MODEL_CARD_NAME]))
+    except Exception as err:
+        raise FileNotFoundError(
+            f"{adapter} is neither a local adapter folder nor a Hub repository that could be fetched or found in the "
+            f"local HF cache ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
+        ) from None
+
+
+def _check_meta(meta: Any, path: Path) -> None:
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: expected a JSON object at the top level, got {type(meta).__name__}")
+    version = meta.get("format_version")
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise ValueError(f"{path}: field 'format_version' must be an integer, got {version!r}")
+    if not 1 <= version <= FORMAT_VERSION:
+        raise ValueError(f"{path} has format version {version}; this spatiallm_rgbb reads 1 to {FORMAT_VERSION}")
+    missing = [k for k in _REQUIRED_META if k not in meta]
+    if missing:
+        raise ValueError(f"{path} lacks the fields {missing}; was it written by spatiallm_rgbb.save_adapter?")
+    unknown = sorted(set(meta) - set(_META_FIELDS))
+    if unknown:
+        raise ValueError(f"{path} has unknown fields {unknown}; format {version} has {list(_META_FIELDS)}")
+    for key in WIDTH_KEYS:
+        v = meta[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{path}: field {key!r} must be a positive integer, got {v!r}")
+    if not isinstance(meta["backbone_adapter"], str) or not meta["backbone_adapter"]:
+        raise ValueError(f"{path}: field 'backbone_adapter' must be a non-empty string, got {meta['backbone_adapter']!r}")
+    if not isinstance(meta["includes_projector"], bool):
+        raise ValueError(f"{path}: field 'includes_projector' must be true or false, got {meta['includes_projector']!r}")
+    if "spatiallm_rgbb_version" in meta and not isinstance(meta["spatiallm_rgbb_version"], str):
+        raise ValueError(f"{path}: field 'spatiallm_rgbb_version' must be a string")
+
+
+def _read_weights(path: Path) -> Dict[str, torch.Tensor]:
     from safetensors.torch import load_file
 
-    path = Path(directory)
+    try:
+        return load_file(str(path))
+    except Exception as err:  # safetensors raises SafetensorError / OSError / ValueError for a bad file
+        raise ValueError(f"{path} is not a readable safetensors file ({type(err).__name__}: {err})") from None
+
+
+def read_adapter(directory: PathLike) -> SavedAdapter:
+    """Read and validate ``rgbb_config.json`` and ``rgbb_adapter.safetensors`` from ``directory``.
+
+    ``directory`` may be a Hub id ``org/name`` (see :func:`resolve_adapter_path`).
+
+    Raises:
+        FileNotFoundError: the folder or one of the two files is missing.
+        ValueError: anything in them is malformed (the message names the file and the field).
+    """
+    path = resolve_adapter_path(directory)
+    recover_directory(path)
     config_path, weights_path = path / CONFIG_NAME, path / WEIGHTS_NAME
     for p in (config_path, weights_path):
         if not p.is_file():
             raise FileNotFoundError(f"{p} not found: an adapter directory holds {CONFIG_NAME} and {WEIGHTS_NAME}")
-    meta = json.loads(config_path.read_text())
-    if int(meta.get("format_version", -1)) > FORMAT_VERSION:
+    try:
+        meta = json.loads(config_path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{config_path} is not valid JSON: {err}") from None
+    _check_meta(meta, config_path)
+    config = RGBBConfig.from_saved(meta["rgbb_config"], source=str(config_path))
+    tensors = _read_weights(weights_path)
+    check_tensors(tensors, str(weights_path))
+    has_projector = any(k.startswith(PROJECTOR_PREFIX) for k in tensors)
+    if has_projector != meta["includes_projector"]:
         raise ValueError(
-            f"{config_path} has format version {meta.get('format_version')}; this spatiallm_rgbb reads up to {FORMAT_VERSION}"
+            f"{config_path} says includes_projector: {json.dumps(meta['includes_projector'])}, but {weights_path} "
+            f"{'holds' if has_projector else 'holds no'} projector tensors ({PROJECTOR_PREFIX}*)"
         )
-    for key in ("rgbb_config", "base_in_channels", "stem_width", "token_width"):
-        if key not in meta:
-            raise ValueError(f"{config_path} lacks the field {key!r}; was it written by spatiallm_rgbb.save_adapter?")
-    return SavedAdapter(directory=path, meta=meta, tensors=load_file(str(weights_path)))
+    return SavedAdapter(directory=path, meta=meta, tensors=tensors, config=config)

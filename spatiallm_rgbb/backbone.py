@@ -19,7 +19,9 @@ from torch import nn
 from .adapters import build_backbone, get_adapter
 from .config import RGBBConfig
 from .module import PLUGIN_ATTR
-from .wrap import attach, is_wrapped, projector_in_features, unwrap
+from .plugin_state import load_plugin_state
+from .containers import find_wrapped_host, is_wrapped
+from .wrap import attach, projector_in_features, unwrap
 
 TOKEN_HOOK_ATTR = "_rgbb_token_tensor_hook"
 
@@ -92,6 +94,7 @@ def swap_backbone(
     """
     adapter = get_adapter(name)
     wrapped = is_wrapped(model)
+    model = find_wrapped_host(model) if wrapped else model
     plugin_config = getattr(model, PLUGIN_ATTR).config if wrapped else (config or RGBBConfig())
     backbone_attr, projector_attr = plugin_config.backbone_attr, plugin_config.projector_attr
     old = getattr(model, backbone_attr)
@@ -126,10 +129,7 @@ def swap_backbone(
     if wrapped:
         cfg = RGBBConfig.from_dict({**plugin_config.to_dict(), "backbone_adapter": name})
         plugin = attach(model, cfg)
-        current = plugin.state_dict()
-        kept = {k: v for k, v in saved_state.items() if k in current and current[k].shape == v.shape}
-        dropped = sorted(set(current) - set(kept))
-        plugin.load_state_dict({**current, **kept})
+        dropped = load_plugin_state(model, plugin, saved_state, source="the adapter before swap_backbone", strict=False)
         if dropped:
             warnings.warn(
                 f"swap_backbone: the RGBB adapter's widths changed; re-initialised {dropped}", stacklevel=2

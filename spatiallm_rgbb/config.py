@@ -1,99 +1,217 @@
-"""``RGBBConfig``: every knob of the RGBB adapter, saved as JSON beside the adapter weights."""
+"""``RGBBConfig``: every knob of the RGBB adapter, saved as JSON beside the adapter weights.
+
+PEFT-style: a dataclass whose fields carry ``metadata={"help": ..., "read": ...}``. ``read`` says when the plugin
+reads the field:
+
+- ``"live"``: at every forward (changing ``config.alpha`` on a wrapped model takes effect at the next call);
+- ``"wrap"``: once, when :func:`spatiallm_rgbb.wrap` builds the plugin (the module structure depends on it; to
+  change it, ``unwrap`` and ``wrap`` again);
+- ``"set_trainable"``: when the plugin's trainable flags are set (``wrap``, ``apply_freezing``, ``apply_lora``).
+
+Every value is validated in one place, :func:`check_field`, on construction AND on every later assignment, and
+:meth:`RGBBConfig.from_saved` applies the same checks to a saved file (naming the file).
+"""
 
 from __future__ import annotations
 
 import dataclasses
-import json
+import math
+import numbers
 from dataclasses import dataclass, field
-from typing import Any, Dict
+from typing import Any, Dict, Literal, Mapping, Optional, Tuple
+
+__all__ = ["FORMAT1_REQUIRED_FIELDS", "LEGACY_FIELDS", "RGBBConfig", "check_field", "field_help"]
+
+PrototypePasses = Literal["auto", "batched", "separate"]
+PrototypeGrad = Literal["auto", "always", "never"]
+
+# the fields every format-1 rgbb_config.json carries: the first save_adapter (2026-12-12) wrote exactly these
+# (plus "extra"); the prototype options and train_code_stem came later and default when absent
+FORMAT1_REQUIRED_FIELDS: Tuple[str, ...] = (
+    "alpha", "lambda_ratio", "lambda_budget", "lambda_entropy", "eps", "use_shift", "delta_hidden",
+    "router_hidden", "aux_hidden", "backbone_adapter", "backbone_attr", "projector_attr", "stem_path",
+)
+# written by older versions, read by none: accepted in a saved file (an object) and ignored
+LEGACY_FIELDS: Tuple[str, ...] = ("extra",)
+
+
+def _f(default: Any, help: str, read: str) -> Any:
+    return field(default=default, metadata={"help": help, "read": read})
+
+
+# (kind, extra) per field: kinds float / bool / int / str / literal; extra holds the range or the choices
+_SPECS: Dict[str, Tuple[str, Any]] = {
+    "alpha": ("float", ">=0"),
+    "lambda_ratio": ("float", ">=0"),
+    "lambda_budget": ("float", ">=0"),
+    "lambda_entropy": ("float", ">=0"),
+    "eps": ("float", ">0"),
+    "use_shift": ("bool", None),
+    "delta_hidden": ("int", ">=1"),
+    "router_hidden": ("int", ">=1"),
+    "aux_hidden": ("int", ">=1"),
+    "backbone_adapter": ("str", None),
+    "backbone_attr": ("str", None),
+    "projector_attr": ("str", None),
+    "stem_path": ("optional_str", None),
+    "prototype_passes": ("literal", ("auto", "batched", "separate")),
+    "prototype_grad": ("literal", ("auto", "always", "never")),
+    "prototype_point_budget": ("optional_int", ">=1"),
+    "prototype_seed": ("int", ">=0"),
+    "train_code_stem": ("bool", None),
+}
+
+
+def _number(name: str, value: Any, integral: bool) -> Any:
+    kind = numbers.Integral if integral else numbers.Real
+    if isinstance(value, bool) or not isinstance(value, kind):
+        what = "an integer" if integral else "a number"
+        raise TypeError(f"RGBBConfig.{name} must be {what}, got {type(value).__name__} {value!r}")
+    out = int(value) if integral else float(value)
+    if not integral and not math.isfinite(out):
+        raise ValueError(f"RGBBConfig.{name} must be finite, got {out!r}")
+    return out
+
+
+def _in_range(name: str, value: Any, rule: Optional[str]) -> None:
+    if rule is None:
+        return
+    op, bound = rule[:2] if rule[1] == "=" else rule[:1], float(rule[2:] if rule[1] == "=" else rule[1:])
+    ok = value >= bound if op == ">=" else value > bound
+    if not ok:
+        raise ValueError(f"RGBBConfig.{name} must be {op} {bound:g}, got {value!r}")
+
+
+def check_field(name: str, value: Any) -> Any:
+    """Validate one field; returns the value normalised (ints stay ints, numbers given for floats become float).
+
+    Raises:
+        TypeError: wrong type (e.g. ``use_shift="no"``, ``alpha="0.1"``, ``prototype_point_budget=2.5``).
+        ValueError: out of range, not finite, or not one of a ``Literal``'s choices; unknown field name.
+    """
+    if name not in _SPECS:
+        raise ValueError(f"unknown RGBBConfig field {name!r}; known fields: {sorted(_SPECS)}")
+    kind, extra = _SPECS[name]
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise TypeError(f"RGBBConfig.{name} must be True or False, got {type(value).__name__} {value!r}")
+        return value
+    if kind in ("str", "optional_str", "literal"):
+        if value is None and kind == "optional_str":
+            return None
+        if not isinstance(value, str) or not value:
+            expected = "a non-empty string or None" if kind == "optional_str" else "a non-empty string"
+            raise TypeError(f"RGBBConfig.{name} must be {expected}, got {type(value).__name__} {value!r}")
+        if kind == "literal" and value not in extra:
+            raise ValueError(f"RGBBConfig.{name} must be one of {list(extra)}, got {value!r}")
+        return value
+    if kind == "optional_int" and value is None:
+        return None
+    out = _number(name, value, integral=kind in ("int", "optional_int"))
+    _in_range(name, out, extra)
+    return out
 
 
 @dataclass
 class RGBBConfig:
     """Configuration of the RGBB adapter (feature hook, routed semantic shift, loss hook).
 
-    Attributes:
-        alpha: residual scale of the semantic shift, ``h' = h + alpha * sum_k w_k delta_k`` (fixed, not learned).
-        lambda_ratio: weight of ``KL(p_gt || p_hat)`` (auxiliary ratio head against the point-count ratio).
-        lambda_budget: weight of ``||w_bar - p_gt||^2`` (mean routing mass against the point-count ratio).
-        lambda_entropy: weight of the routing entropy ``H(w)``, *subtracted* from the loss (maximised).
-        eps: numerical stabiliser inside ``log(w + eps)`` of the entropy.
-        use_shift: build and apply the routed semantic shift; ``False`` keeps only the input code (the paper's
-            "raw + RGBB, no shift" variant) and adds no regularizers.
-        delta_hidden: hidden width of each per-group delta MLP ``phi_k``.
-        router_hidden: hidden width of the token router ``r``.
-        aux_hidden: hidden width of the auxiliary ratio head ``g``.
-        backbone_adapter: a registered adapter name (``spatiallm_rgbb.adapters.registered_adapters()``) or
-            ``"auto"`` to detect it from the backbone's structure.
-        backbone_attr: attribute of the host holding the point encoder (SpatialLM: ``point_backbone``).
-        projector_attr: attribute of the host holding the projector (SpatialLM: ``point_proj``).
-        stem_path: dotted path of the encoder's input Linear inside the backbone (Sonata / Utonia:
-            ``embedding.stem.linear``); ``None`` lets the adapter decide.
-        prototype_passes: how the class-filtered passes run: ``"batched"`` (all subsets of a call in one encoder
-            call), ``"separate"`` (one call per subset) or ``"auto"`` (batched where the adapter reports the
-            encoder batch-invariant, so the prototypes are exact either way).
-        prototype_grad: ``"auto"`` (filtered passes without autograd when no backbone parameter requires grad),
-            ``"always"`` or ``"never"``. Without autograd the stem's code columns learn from the main pass only.
-        prototype_point_budget: opt-in approximate prototypes: at most this many points per group and scene
-            enter the filtered passes (a seeded random choice); ``None`` (default) is exact.
-        prototype_seed: seed of that choice.
-        train_code_stem: whether the stem's 3 code columns train. ``False`` keeps them fixed (zero for a new
-            adapter, the saved values for a loaded one): the code then acts only through the class-filtered passes
-            and the routed shift, and with a frozen encoder nothing back-propagates into the encoder at all (the
-            cheapest training recipe: no backward through the point tower). ``True`` (default) is the paper's
-            method; with a frozen encoder its backward still runs through the encoder to reach those columns.
+    See each field's ``metadata["help"]`` (or :func:`field_help`) and the module docstring for when it is read.
     """
 
-    alpha: float = 0.1
-    lambda_ratio: float = 0.01
-    lambda_budget: float = 0.01
-    lambda_entropy: float = 0.001
-    eps: float = 1e-6
-    use_shift: bool = True
-    delta_hidden: int = 64
-    router_hidden: int = 128
-    aux_hidden: int = 32
-    backbone_adapter: str = "auto"
-    backbone_attr: str = "point_backbone"
-    projector_attr: str = "point_proj"
-    stem_path: Any = None
-    prototype_passes: str = "auto"
-    prototype_grad: str = "auto"
-    prototype_point_budget: Any = None
-    prototype_seed: int = 0
-    train_code_stem: bool = True
-    extra: Dict[str, Any] = field(default_factory=dict)
+    alpha: float = _f(0.1, "residual scale of the semantic shift, h' = h + alpha * sum_k w_k delta_k (fixed, not "
+                      "learned); >= 0", "live")
+    lambda_ratio: float = _f(0.01, "weight of KL(p_gt || p_hat), the auxiliary ratio head against the point-count "
+                             "ratio; >= 0", "live")
+    lambda_budget: float = _f(0.01, "weight of ||w_bar - p_gt||^2, the mean routing mass against the point-count "
+                              "ratio; >= 0", "live")
+    lambda_entropy: float = _f(0.001, "weight of the routing entropy H(w), subtracted from the loss (maximised); "
+                               ">= 0", "live")
+    eps: float = _f(1e-6, "numerical stabiliser inside log(w + eps) of the entropy; > 0", "live")
+    use_shift: bool = _f(True, "build and apply the routed semantic shift; False keeps only the input code (the "
+                         "paper's raw + RGBB, no shift variant) and adds no regularizers", "wrap")
+    delta_hidden: int = _f(64, "hidden width of each per-group delta MLP phi_k", "wrap")
+    router_hidden: int = _f(128, "hidden width of the token router r", "wrap")
+    aux_hidden: int = _f(32, "hidden width of the auxiliary ratio head g", "wrap")
+    backbone_adapter: str = _f("auto", "a registered backbone adapter name "
+                               "(spatiallm_rgbb.adapters.registered_adapters()) or 'auto' to detect it from the "
+                               "encoder's structure", "wrap")
+    backbone_attr: str = _f("point_backbone", "attribute of the host holding the point encoder (SpatialLM: "
+                            "point_backbone)", "wrap")
+    projector_attr: str = _f("point_proj", "attribute of the host holding the projector (SpatialLM: point_proj)",
+                             "wrap")
+    stem_path: Optional[str] = _f(None, "dotted path of the encoder's input Linear inside the backbone (Sonata / "
+                                  "Utonia: embedding.stem.linear); None lets the backbone adapter decide", "wrap")
+    prototype_passes: PrototypePasses = _f("auto", "how the class-filtered passes run: 'batched' (all subsets of a "
+                                           "call in one encoder call), 'separate' (one call per subset) or 'auto' "
+                                           "(batched where the backbone adapter reports the encoder "
+                                           "batch-invariant, so the prototypes are exact either way)", "live")
+    prototype_grad: PrototypeGrad = _f("auto", "'auto' (filtered passes without autograd when no backbone "
+                                       "parameter requires grad), 'always' or 'never'; without autograd the stem's "
+                                       "code columns learn from the main pass only", "live")
+    prototype_point_budget: Optional[int] = _f(None, "opt-in approximate prototypes: at most this many points per "
+                                               "group and scene enter the filtered passes (a seeded random "
+                                               "choice); None (default) is exact", "live")
+    prototype_seed: int = _f(0, "seed of the prototype_point_budget choice; >= 0", "live")
+    train_code_stem: bool = _f(True, "whether the stem's 3 code columns train; False keeps them fixed (zero for a "
+                               "new adapter, the saved values for a loaded one): the code then acts only through "
+                               "the class-filtered passes and the shift, and with a frozen encoder nothing "
+                               "back-propagates into the encoder (the cheapest recipe). True is the paper's "
+                               "method", "set_trainable")
 
-    def __post_init__(self) -> None:
-        if not self.alpha >= 0:
-            raise ValueError(f"alpha must be >= 0, got {self.alpha}")
-        for name in ("lambda_ratio", "lambda_budget", "lambda_entropy"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not self.eps > 0:
-            raise ValueError(f"eps must be > 0, got {self.eps}")
-        if self.prototype_passes not in ("auto", "batched", "separate"):
-            raise ValueError(f"prototype_passes must be 'auto', 'batched' or 'separate', got {self.prototype_passes!r}")
-        if self.prototype_grad not in ("auto", "always", "never"):
-            raise ValueError(f"prototype_grad must be 'auto', 'always' or 'never', got {self.prototype_grad!r}")
-        if self.prototype_point_budget is not None and int(self.prototype_point_budget) < 1:
-            raise ValueError(f"prototype_point_budget must be a positive integer or None, got {self.prototype_point_budget}")
-        if not isinstance(self.train_code_stem, bool):
-            raise ValueError(f"train_code_stem must be True or False, got {self.train_code_stem!r}")
-        for name in ("delta_hidden", "router_hidden", "aux_hidden"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
+    def __setattr__(self, name: str, value: Any) -> None:
+        super().__setattr__(name, check_field(name, value))
 
     def to_dict(self) -> Dict[str, Any]:
+        """Every field, JSON-ready (what ``save_adapter`` writes under ``rgbb_config``)."""
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: Dict[str, Any]) -> "RGBBConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> "RGBBConfig":
+        """A config from a mapping of field values; fields left out take their defaults, unknown fields raise."""
+        if not isinstance(data, Mapping):
+            raise TypeError(f"RGBBConfig.from_dict expects a mapping of field values, got {type(data).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"unknown RGBBConfig fields {unknown}; known fields: {sorted(known)}")
         return cls(**data)
 
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+    @classmethod
+    def from_saved(cls, data: Any, source: str = "rgbb_config") -> "RGBBConfig":
+        """A config from a saved file's ``rgbb_config`` object (format 1), strictly.
+
+        The fields of :data:`FORMAT1_REQUIRED_FIELDS` must be present (a missing ``alpha`` never reloads the
+        default silently), the later ones default, :data:`LEGACY_FIELDS` are accepted and ignored, anything else
+        is refused. Every error is a ``ValueError`` that names ``source`` and the field.
+        """
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{source}: 'rgbb_config' must be a JSON object, got {_json_type(data)}")
+        missing = [k for k in FORMAT1_REQUIRED_FIELDS if k not in data]
+        if missing:
+            raise ValueError(f"{source}: 'rgbb_config' lacks the required fields {missing}")
+        for legacy in LEGACY_FIELDS:
+            if legacy in data and not isinstance(data[legacy], Mapping):
+                raise ValueError(f"{source}: legacy field 'rgbb_config.{legacy}' must be an object, got "
+                                 f"{_json_type(data[legacy])}")
+        values = {k: v for k, v in data.items() if k not in LEGACY_FIELDS}
+        try:
+            return cls.from_dict(values)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{source}: field 'rgbb_config' is invalid: {err}") from None
+
+
+def _json_type(value: Any) -> str:
+    names = {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null",
+             int: "an integer", float: "a number"}
+    return names.get(type(value), type(value).__name__)
+
+
+def field_help(name: Optional[str] = None) -> Any:
+    """The help text of one field, or ``{field: (help, read)}`` for all of them."""
+    fields = {f.name: (f.metadata["help"], f.metadata["read"]) for f in dataclasses.fields(RGBBConfig)}
+    if name is not None:
+        if name not in fields:
+            raise ValueError(f"unknown RGBBConfig field {name!r}; known fields: {sorted(fields)}")
+        return fields[name][0]
+    return fields

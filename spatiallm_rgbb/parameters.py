@@ -8,14 +8,13 @@ from typing import Dict, Tuple
 from torch import nn
 
 from .module import PLUGIN_ATTR
-from .wrap import _unwrap_containers, is_wrapped
+from .containers import unwrapped_host, wrapped_host_or_none
 
 
 def _host(model: nn.Module) -> nn.Module:
-    for m in _unwrap_containers(model):
-        if is_wrapped(m) or hasattr(m, "point_backbone"):
-            return m
-    return model
+    """The wrapped host, else the container level holding ``point_backbone`` (see ``unwrapped_host``)."""
+    host = wrapped_host_or_none(model)
+    return host if host is not None else unwrapped_host(model)
 
 
 def parameter_breakdown(model: nn.Module) -> "OrderedDict[str, Tuple[int, int]]":
@@ -26,7 +25,7 @@ def parameter_breakdown(model: nn.Module) -> "OrderedDict[str, Tuple[int, int]]"
     counted once.
     """
     host = _host(model)
-    plugin = getattr(host, PLUGIN_ATTR, None) if is_wrapped(host) else None
+    plugin = getattr(host, PLUGIN_ATTR, None)
     backbone_attr = plugin.config.backbone_attr if plugin is not None else "point_backbone"
     projector_attr = plugin.config.projector_attr if plugin is not None else "point_proj"
     parts: "OrderedDict[str, list]" = OrderedDict()

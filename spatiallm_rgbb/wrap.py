@@ -21,8 +21,10 @@ from typing import Any, Dict, Optional, Union
 import torch
 from torch import nn
 
+from .adapter_io import read_adapter
 from .adapters import detect_adapter, get_adapter
 from .config import RGBBConfig
+from .containers import find_wrapped_host, is_wrapped
 from .hooks.feature import CodeInputHook, StemCodeHook
 from .hooks.loss import RegularizerLossHook
 from .hooks.shift import SemanticShiftHook
@@ -49,33 +51,9 @@ def projector_in_features(projector: nn.Module) -> int:
     raise TypeError(f"cannot find the input width of the projector {type(projector).__name__}: it holds no nn.Linear")
 
 
-def is_wrapped(model: nn.Module) -> bool:
-    """Whether ``model`` carries an RGBB adapter."""
-    return isinstance(getattr(model, PLUGIN_ATTR, None), RGBBAdapterModule)
-
-
 def get_plugin(model: nn.Module) -> RGBBAdapterModule:
     """The ``rgbb`` module of a wrapped model (also through a PEFT or DDP wrapper)."""
-    for candidate in _unwrap_containers(model):
-        if is_wrapped(candidate):
-            return getattr(candidate, PLUGIN_ATTR)
-    raise ValueError(f"{type(model).__name__} is not wrapped with spatiallm_rgbb.wrap")
-
-
-def _unwrap_containers(model: nn.Module):
-    """The model, then what DDP (``.module``) and PEFT (``.base_model.model``) wrap, depth first."""
-    seen = []
-    stack = [model]
-    while stack:
-        m = stack.pop()
-        if m is None or any(m is s for s in seen):
-            continue
-        seen.append(m)
-        yield m
-        stack.extend(
-            c for c in (getattr(m, "module", None), getattr(getattr(m, "base_model", None), "model", None))
-            if isinstance(c, nn.Module)
-        )
+    return getattr(find_wrapped_host(model), PLUGIN_ATTR)
 
 
 def wrap(
@@ -101,8 +79,6 @@ def wrap(
     if adapter is not None:
         if config is not None:
             raise ValueError("pass either config= or adapter= (the saved adapter carries its own config), not both")
-        from .adapter_io import read_adapter
-
         saved = read_adapter(adapter)
         config = saved.config
     config = config or RGBBConfig()
@@ -169,13 +145,14 @@ def unwrap(model: nn.Module) -> nn.Module:
     """Remove every hook and module ``wrap`` added; the host's state dict is again exactly the original."""
     if not is_wrapped(model):
         raise ValueError(f"{type(model).__name__} is not wrapped with spatiallm_rgbb")
-    plugin: RGBBAdapterModule = getattr(model, PLUGIN_ATTR)
+    host = find_wrapped_host(model)
+    plugin: RGBBAdapterModule = getattr(host, PLUGIN_ATTR)
     for handle in reversed(plugin.handles):
         handle.remove()
     plugin.handles.clear()
     plugin.runtime.frames.clear()
     plugin.runtime.scene_stats.clear()
-    delattr(model, PLUGIN_ATTR)
+    delattr(host, PLUGIN_ATTR)
     return model
 
 

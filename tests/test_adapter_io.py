@@ -30,7 +30,7 @@ def test_saved_adapter_restores_identical_logits_on_a_fresh_host(tmp_path, token
         expected = model(**prompt, point_clouds=rows).logits
     out = rgbb.save_adapter(model, tmp_path / "adapter")
     files = sorted(p.name for p in out.iterdir())
-    assert files == ["rgbb_adapter.safetensors", "rgbb_config.json"]
+    assert files == ["README.md", "rgbb_adapter.safetensors", "rgbb_config.json"]
     meta = json.loads((out / "rgbb_config.json").read_text())
     assert meta["rgbb_config"]["alpha"] == 0.3 and meta["token_width"] == 64 and meta["base_in_channels"] == 6
     tensors = load_file(str(out / "rgbb_adapter.safetensors"))

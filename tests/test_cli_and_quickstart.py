@@ -27,4 +27,4 @@ def test_quickstart_trains_generates_and_reloads_identically(tmp_path):
     assert len(result["history"]) == 2
     assert all(set(r) == {"loss", "loss_ar", "loss_ratio", "loss_budget", "entropy"} for r in result["history"])
     assert result["reload_max_abs_diff"] == 0.0
-    assert sorted(p.name for p in (tmp_path / "adapter").iterdir()) == ["rgbb_adapter.safetensors", "rgbb_config.json"]
+    assert sorted(p.name for p in (tmp_path / "adapter").iterdir()) == ["README.md", "rgbb_adapter.safetensors", "rgbb_config.json"]

@@ -41,7 +41,8 @@ from torch import nn
 from transformers import TrainerCallback
 
 from ..hooks.loss import RegularizerLossHook
-from ..wrap import get_plugin, is_wrapped, last_loss_terms
+from ..containers import find_wrapped_host as _find_wrapped_host
+from ..wrap import get_plugin, last_loss_terms
 
 TERM_KEYS = ("loss_ratio", "loss_budget", "entropy")
 ROUTING_KEYS = ("routing_furniture", "routing_wall", "routing_opening")
@@ -50,13 +51,9 @@ _SLOTS = 11
 
 
 def find_wrapped_host(model: nn.Module) -> nn.Module:
-    """The wrapped host inside ``model`` (itself, or inside a PEFT / DDP container)."""
-    for m in model.modules():
-        if is_wrapped(m):
-            return m
-    raise ValueError(
-        f"{type(model).__name__} holds no model wrapped with spatiallm_rgbb.wrap; wrap the host before training"
-    )
+    """The wrapped host inside ``model`` (itself, or inside a PEFT / DDP container); see
+    :func:`spatiallm_rgbb.find_wrapped_host`, which this is."""
+    return _find_wrapped_host(model)
 
 
 def _argument(signature: Optional[inspect.Signature], name: str, args: tuple, kwargs: dict) -> Any:

@@ -26,7 +26,7 @@ from typing import Dict, Optional, Tuple
 from torch import nn
 
 from ..module import PLUGIN_ATTR
-from ..wrap import is_wrapped
+from ..containers import carries_plugin, unwrapped_host, wrapped_host_or_none
 
 FREEZING_RECIPES: Dict[str, Tuple[str, ...]] = {
     "full": (),
@@ -37,12 +37,9 @@ FREEZING_RECIPES: Dict[str, Tuple[str, ...]] = {
 
 
 def _host(model: nn.Module) -> nn.Module:
-    for m in model.modules():
-        if is_wrapped(m):
-            return m
-    inner = getattr(model, "module", model)  # DDP
-    base = getattr(getattr(inner, "base_model", None), "model", None)  # PEFT
-    return base if isinstance(base, nn.Module) else inner
+    """The wrapped host, else the innermost container level (PEFT / DDP looked through), else ``model``."""
+    host = wrapped_host_or_none(model)
+    return host if host is not None else unwrapped_host(model)
 
 
 def apply_freezing(model: nn.Module, recipe: Optional[str] = "full") -> Dict[str, int]:
@@ -68,7 +65,7 @@ def apply_freezing(model: nn.Module, recipe: Optional[str] = "full") -> Dict[str
             "base weights; with LoRA choose what trains with apply_lora(train_projector=..., train_adapter=...)"
         )
     host = _host(model)
-    if is_wrapped(host):
+    if carries_plugin(host):
         getattr(host, PLUGIN_ATTR).set_trainable(True)  # honours RGBBConfig.train_code_stem
     counts = {"trainable": 0, "frozen": 0, "plugin_trainable": 0}
     seen = set()
