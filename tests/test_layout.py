@@ -58,15 +58,17 @@ def test_round_trip_metric_and_bins_exact():
 
 def test_serialize_order_and_id_modulo_like_spatiallm():
     layout = Layout(
-        bboxes=[Bbox(1234, "tv", 1.0, 1.0, 1.0, 0.0, -0.5, 0.1, 0.4)],
+        bboxes=[Bbox(1234, "tv", 1.0, 1.0, 1.0, 0.0, 0.5, 0.1, 0.4)],
         doors=[Door(1002, 3, 1.0, 2.0, 1.0, 0.8, 2.0)],
         walls=[Wall(3, 0, 0, 0, 1, 0, 0, 2, 0)],
     )
     assert layout.to_text().split("\n") == [
         "wall_3=Wall(0,0,0,1,0,0,2,0)",
         "door_2=Door(wall_3,1.0,2.0,1.0,0.8,2.0)",
-        "bbox_234=Bbox(tv,1.0,1.0,1.0,0.0,0.5,0.1,0.4)",  # scale stored as |scale|
+        "bbox_234=Bbox(tv,1.0,1.0,1.0,0.0,0.5,0.1,0.4)",
     ]
+    with pytest.raises(ValueError, match="bbox_1234.scale_x"):  # SpatialLM's abs() would hide the sign
+        Bbox(1234, "tv", 1.0, 1.0, 1.0, 0.0, -0.5, 0.1, 0.4)
 
 
 def test_bad_lines_skipped_and_reported_with_source_and_line():

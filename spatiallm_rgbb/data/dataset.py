@@ -24,7 +24,8 @@ import numpy as np
 import torch
 
 from ..layout import Layout
-from .preprocess import DEFAULT_NUM_BINS, preprocess_point_cloud
+from .ply import load_labels, read_point_cloud
+from .preprocess import DEFAULT_NUM_BINS, grid_size_for, preprocess_point_cloud
 
 IGNORE_INDEX = -100
 CodeSource = Union[str, Callable[[np.ndarray, Layout], np.ndarray]]
@@ -52,27 +53,53 @@ class SceneRecord:
     labels_path: Optional[Path] = None
     extra: Dict[str, Any] = field(default_factory=dict)
 
-    def load(self) -> "SceneRecord":
-        """A copy with every field read from disk where only a path was given."""
+    def load(self, strict_layout: bool = True) -> "SceneRecord":
+        """A copy with every field read from disk where only a path was given.
+
+        The ground-truth layout is parsed strictly by default: a malformed line (a target the model
+        would silently not learn) raises :class:`~spatiallm_rgbb.layout.LayoutParseError` naming the
+        scene or file and the line; ``strict_layout=False`` skips such lines with a warning.
+
+        Raises:
+            FileNotFoundError / ValueError / TypeError naming the scene and the file or field.
+        """
         points, colors, groups, layout = self.points, self.colors, self.groups, self.layout
+        where = f"scene {self.scene_id}"
         if points is None:
             if self.pcd_path is None:
-                raise ValueError(f"scene {self.scene_id}: neither points nor pcd_path given")
-            from .ply import read_point_cloud
-
+                raise ValueError(f"{where}: neither points nor pcd_path given")
             cloud = read_point_cloud(self.pcd_path)
             points, colors = cloud.points, cloud.colors
+        points = _array(points, where, "points", (None, 3))
+        if colors is not None:
+            colors = _array(colors, where, "colors", (len(points), 3))
         if layout is None:
             if self.layout_path is None:
-                raise ValueError(f"scene {self.scene_id}: neither layout nor layout_path given")
-            layout = Layout.from_file(str(self.layout_path))
+                raise ValueError(f"{where}: neither layout nor layout_path given")
+            layout = Layout.from_file(str(self.layout_path), strict=strict_layout)
         elif isinstance(layout, str):
-            layout = Layout.from_text(layout, source=self.scene_id)
+            layout = Layout.from_text(layout, source=where, strict=strict_layout)
+        elif not isinstance(layout, Layout):
+            raise TypeError(f"{where}: layout must be a Layout, layout text or None, got {type(layout).__name__}")
         if groups is None and self.labels_path is not None:
-            from .ply import load_labels
-
             groups = load_labels(self.labels_path, num_points=len(points))
+        if groups is not None:
+            groups = _array(groups, where, "groups", (len(points),))
         return SceneRecord(self.scene_id, points, colors, layout, groups, extra=dict(self.extra))
+
+
+def _array(value: Any, where: str, name: str, shape: tuple) -> np.ndarray:
+    """``value`` as a numeric numpy array of ``shape`` (None = any length); errors name the record and field."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{where}: {name} is not an array ({exc})") from None
+    if arr.dtype.kind not in "iuf":
+        raise TypeError(f"{where}: {name} must be numeric, got dtype {arr.dtype}")
+    expected = tuple("N" if d is None else d for d in shape)
+    if arr.ndim != len(shape) or any(d is not None and d != a for d, a in zip(shape, arr.shape)):
+        raise ValueError(f"{where}: {name} has shape {arr.shape}, expected {expected}")
+    return arr
 
 
 def records_from_folder(root: Union[str, Path], split: Optional[str] = None) -> List[SceneRecord]:
@@ -82,20 +109,28 @@ def records_from_folder(root: Union[str, Path], split: Optional[str] = None) -> 
     Args:
         root: the dataset folder.
         split: keep only this split (needs ``split.csv``); None keeps every scene with a PLY file.
+    Raises:
+        FileNotFoundError / NotADirectoryError / ValueError naming the folder, ``split.csv`` (and its
+        row) or the scenes whose PLY or layout file is missing - checked here, before any training.
     """
     root = Path(root)
+    if not root.exists():
+        raise FileNotFoundError(f"dataset folder {str(root)!r} does not exist")
+    if not root.is_dir():
+        raise NotADirectoryError(f"dataset folder {str(root)!r} is not a folder")
     if split is not None:
-        split_file = root / "split.csv"
-        if not split_file.is_file():
-            raise FileNotFoundError(f"{split_file} not found: split={split!r} needs a split.csv (scene_id,split)")
-        with open(split_file, newline="") as fh:
-            ids = [row["scene_id"] for row in csv.DictReader(fh) if row["split"] == split]
-        if not ids:
-            raise ValueError(f"{split_file} lists no scene of split {split!r}")
+        ids = _split_ids(root / "split.csv", split)
     else:
         ids = sorted(p.stem for p in (root / "pcd").glob("*.ply"))
         if not ids:
             raise FileNotFoundError(f"no PLY files under {root / 'pcd'}")
+    missing = [f"{sid} ({kind})" for sid in ids for kind, path in
+               (("pcd", root / "pcd" / f"{sid}.ply"), ("layout", root / "layout" / f"{sid}.txt")) if not path.is_file()]
+    if missing:
+        raise FileNotFoundError(
+            f"dataset {str(root)!r}: {len(missing)} missing file(s) pcd/<id>.ply or layout/<id>.txt: "
+            f"{missing[:10]}{' ...' if len(missing) > 10 else ''}"
+        )
     records = []
     for sid in ids:
         labels = root / "labels" / f"{sid}.npy"
@@ -108,6 +143,32 @@ def records_from_folder(root: Union[str, Path], split: Optional[str] = None) -> 
             )
         )
     return records
+
+
+def _split_ids(split_file: Path, split: str) -> List[str]:
+    """Scene ids of ``split`` in ``split.csv`` (columns ``scene_id``, ``split``); errors name the file and row."""
+    if not split_file.is_file():
+        raise FileNotFoundError(f"{split_file} not found: split={split!r} needs a split.csv (scene_id,split)")
+    try:
+        with open(split_file, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            columns = reader.fieldnames or []
+            if "scene_id" not in columns or "split" not in columns:
+                raise ValueError(f"{split_file} needs columns 'scene_id' and 'split'; header is {columns}")
+            ids = []
+            for number, row in enumerate(reader, start=2):
+                sid = row["scene_id"]
+                if row["split"] != split:
+                    continue
+                if not isinstance(sid, str) or not sid or sid in (".", "..") or "/" in sid or "\\" in sid \
+                        or "\x00" in sid:
+                    raise ValueError(f"{split_file} row {number}: scene_id {sid!r} is not a plain file name")
+                ids.append(sid)
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"{split_file} is not a readable CSV: {exc}") from None
+    if not ids:
+        raise ValueError(f"{split_file} lists no scene of split {split!r}")
+    return ids
 
 
 def training_layout_text(layout: Layout, offset: np.ndarray, num_bins: int) -> str:
@@ -150,9 +211,20 @@ class LayoutDataset(torch.utils.data.Dataset):
     ) -> None:
         from ..models.tokenizer import build_prompt
 
-        if isinstance(code_source, str) and code_source not in ("oracle", "labels", "none"):
+        if not (callable(code_source) or code_source in ("oracle", "labels", "none")):
             raise ValueError(f"code_source must be 'oracle', 'labels', 'none' or a callable, got {code_source!r}")
-        self.records = list(records)
+        records = list(records)
+        for i, r in enumerate(records):
+            if not isinstance(r, SceneRecord):
+                raise TypeError(f"records[{i}] must be a SceneRecord, got {type(r).__name__}")
+        grid_size_for(num_bins)  # validates num_bins
+        if isinstance(intensity, bool) or not isinstance(intensity, (int, float)) or not 0.0 < intensity <= 1.0:
+            raise ValueError(f"intensity must be a number in (0, 1], got {intensity!r}")
+        if max_length is not None and (isinstance(max_length, bool) or not isinstance(max_length, int) or max_length < 1):
+            raise ValueError(f"max_length must be a positive int or None, got {max_length!r}")
+        if control is not None and not callable(control):
+            raise TypeError(f"control must be a callable (groups, index) -> groups, got {type(control).__name__}")
+        self.records = records
         self.tokenizer = tokenizer
         self.code_source = code_source
         self.num_bins = int(num_bins)
@@ -178,7 +250,13 @@ class LayoutDataset(torch.utils.data.Dataset):
             if record.groups is None:
                 raise ValueError(f"scene {record.scene_id}: code_source='labels' but the record has no groups/labels_path")
             return np.asarray(record.groups)
-        return np.asarray(self.code_source(record.points, record.layout))
+        groups = np.asarray(self.code_source(record.points, record.layout))
+        if groups.shape != (len(record.points),):
+            raise ValueError(
+                f"scene {record.scene_id}: code_source returned groups of shape {groups.shape}, "
+                f"expected ({len(record.points)},)"
+            )
+        return groups
 
     def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
         if self._cache is not None and index in self._cache:

@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field
 from typing import Dict, Optional, Sequence, Union
 
@@ -89,10 +90,18 @@ def load_labels(path: PathLike, num_points: Optional[int] = None) -> np.ndarray:
     """
     if not os.path.exists(path):
         raise FileNotFoundError(f"labels file not found: {path}")
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"labels path {path} is a folder; expected a .npy file")
     try:
         arr = np.load(path, allow_pickle=False)
-    except ValueError as e:
+    except (ValueError, EOFError, OSError) as e:
         raise ValueError(f"{path}: could not read labels ({e}); save them as a plain int or str array") from None
+    if not isinstance(arr, np.ndarray):  # an .npz archive
+        raise ValueError(f"{path}: expected a .npy array of labels, got a {type(arr).__name__}")
+    if arr.dtype.kind == "f" and np.isfinite(arr).all() and not np.mod(arr, 1).any():
+        arr = arr.astype(np.int64)  # integral floats, as some tools save ids
+    if arr.dtype.kind not in "iuUS":
+        raise ValueError(f"{path}: labels must be integers or strings, got dtype {arr.dtype}")
     if arr.ndim == 2 and arr.shape[1] == 1:
         arr = arr[:, 0]
     if arr.ndim != 1:
@@ -108,57 +117,89 @@ _PLY_SIZES = {
 }
 
 
+_PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+
+
+def _parse_ply_header(path: str, head: bytes) -> tuple[str, list, int]:
+    """Validate a PLY header strictly -> (format, elements ``[name, count, [property tokens]]``, body start).
+
+    Every header line must be one of ``ply`` (first), ``format <ascii|binary_*> 1.0``, ``comment ...``,
+    ``obj_info ...``, ``element <name> <count >= 0>``, ``property <type> <name>``,
+    ``property list <count type> <item type> <name>``, ``end_header``; the types are PLY's. open3d's reader
+    is only given files that pass (a malformed header can make it read garbage).
+    """
+    end = head.find(b"end_header")
+    if end < 0:
+        raise ValueError(f"{path}: PLY header has no 'end_header' in its first 64 KiB")
+    nl = head.find(b"\n", end)
+    if nl < 0:
+        raise ValueError(f"{path}: truncated PLY: nothing after 'end_header'")
+    if head[end:nl].strip() != b"end_header":
+        raise ValueError(f"{path}: bad PLY header line {head[end:nl].decode('latin-1')!r}")
+    try:
+        lines = head[:end].decode("ascii").split("\n")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: PLY header holds non-ASCII bytes") from None
+    if lines[0].strip() != "ply":
+        raise ValueError(f"{path}: not a PLY file (first line {lines[0]!r}, expected 'ply')")
+    fmt, elements = None, []
+    for number, line in enumerate(lines[1:], start=2):
+        tok = line.split()
+        bad = f"{path}: bad PLY header line {number} {line.strip()!r}"
+        if not tok or tok[0] in ("comment", "obj_info"):
+            continue
+        if tok[0] == "format":
+            if len(tok) != 3 or tok[1] not in _PLY_FORMATS or tok[2] != "1.0" or fmt is not None:
+                raise ValueError(f"{bad}: expected 'format <{'|'.join(_PLY_FORMATS)}> 1.0' once")
+            fmt = tok[1]
+        elif tok[0] == "element":
+            if len(tok) != 3 or not tok[2].isdigit():
+                raise ValueError(f"{bad}: expected 'element <name> <count>'")
+            elements.append([tok[1], int(tok[2]), []])
+        elif tok[0] == "property":
+            types = tok[2:4] if len(tok) == 5 and tok[1] == "list" else tok[1:2]
+            if not elements or len(tok) not in (3, 5) or (len(tok) == 5 and tok[1] != "list") \
+                    or any(t not in _PLY_SIZES for t in types):
+                raise ValueError(f"{bad}: expected 'property <type> <name>' after an element line")
+            elements[-1][2].append(tok[1:])
+        else:
+            raise ValueError(f"{bad}: not a PLY header keyword")
+    if fmt is None or not elements:
+        raise ValueError(f"{path}: PLY header lacks a format or an element line")
+    return fmt, elements, nl + 1
+
+
 def check_ply(path: PathLike) -> int:
     """Check a PLY file's header against its body; return the declared vertex count.
 
     open3d's readers print a warning and still return a cloud of the declared size filled with
     uninitialized memory when a PLY body is malformed or truncated; this check turns that into an
-    error. Binary files: the body must hold at least (vertices x vertex row size) bytes (when the
-    vertex element comes first and has no list properties). ASCII files: the first ``N`` body lines
-    must each hold one number per vertex property.
+    error. The header is validated strictly (:func:`_parse_ply_header`); the vertex element must
+    have ``x``, ``y`` and ``z``. Binary files: the body must hold at least (vertices x vertex row
+    size) bytes (when the vertex element comes first and has no list properties). ASCII files: the
+    first ``N`` body lines must each hold one number per vertex property.
 
     Raises:
-        ValueError: not a PLY, a malformed header, a truncated or unparsable body.
+        ValueError: naming the file: not a PLY, a malformed header, a truncated or unparsable body.
     """
     path = str(path)
     with open(path, "rb") as f:
         head = f.read(1 << 16)
     if not head.startswith(b"ply"):
         raise ValueError(f"{path}: not a PLY file (no 'ply' magic)")
-    end = head.find(b"end_header")
-    if end < 0:
-        raise ValueError(f"{path}: PLY header has no 'end_header' in its first 64 KiB")
-    nl = head.find(b"\n", end)
-    body_start = (nl + 1) if nl >= 0 else len(head)
-    lines = head[:end].decode("latin-1").splitlines()
-    fmt, elements = None, []
-    for line in lines:
-        tok = line.split()
-        if not tok:
-            continue
-        if tok[0] == "format" and len(tok) >= 2:
-            fmt = tok[1]
-        elif tok[0] == "element" and len(tok) >= 3:
-            try:
-                elements.append([tok[1], int(tok[2]), []])
-            except ValueError:
-                raise ValueError(f"{path}: bad PLY header line {line!r}") from None
-        elif tok[0] == "property" and elements:
-            elements[-1][2].append(tok[1:])
-    if fmt is None or not elements:
-        raise ValueError(f"{path}: PLY header lacks a format or an element line")
+    fmt, elements, body_start = _parse_ply_header(path, head)
     vertex = [e for e in elements if e[0] == "vertex"]
     if not vertex:
         raise ValueError(f"{path}: PLY header declares no vertex element")
     n, props = vertex[0][1], vertex[0][2]
+    names = {p[-1] for p in props}
+    if not {"x", "y", "z"} <= names:
+        raise ValueError(f"{path}: the PLY vertex element has no x/y/z properties (has {sorted(names)})")
     first = elements[0][0] == "vertex"
     scalar = all(p and p[0] != "list" for p in props)
     if fmt.startswith("binary"):
         if first and scalar:
-            try:
-                row = sum(_PLY_SIZES[p[0]] for p in props)
-            except KeyError as e:
-                raise ValueError(f"{path}: unknown PLY property type {e.args[0]!r}") from None
+            row = sum(_PLY_SIZES[p[0]] for p in props)
             have = os.path.getsize(path) - body_start
             if have < n * row:
                 raise ValueError(
@@ -189,6 +230,7 @@ def read_point_cloud(
     path: PathLike,
     label_property: Optional[str] = None,
     labels_path: Optional[PathLike] = None,
+    drop_nonfinite: bool = False,
 ) -> CloudData:
     """Read a point cloud (PLY or any format open3d reads) with optional per-point labels.
 
@@ -196,18 +238,24 @@ def read_point_cloud(
         path: the cloud file.
         label_property: name of a per-point PLY property holding labels (e.g. ``"label"``).
         labels_path: a side ``.npy`` with (N,) labels (alternative to ``label_property``).
+        drop_nonfinite: drop the points with a NaN / inf coordinate (with their colours and labels;
+            a ``UserWarning`` gives the count) instead of raising.
 
     Raises:
-        FileNotFoundError / ValueError: missing file, no points, a missing property (the error lists
-        the properties found), mismatched label count.
+        FileNotFoundError / ValueError, each naming the file: missing file, a folder, not a PLY / a
+        malformed or truncated PLY, no points, points with NaN / inf coordinates (count and first
+        row; unless ``drop_nonfinite``), a missing property (the error lists the properties found),
+        mismatched label count.
     """
     import open3d as o3d
 
     if label_property is not None and labels_path is not None:
         raise ValueError("give label_property or labels_path, not both")
-    path = str(path)
+    path = os.fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"point cloud file not found: {path}")
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"point cloud path {path} is a folder; expected a file")
     declared = check_ply(path) if path.lower().endswith(".ply") else None
     pc = o3d.t.io.read_point_cloud(path)
     props = tuple(pc.point)
@@ -216,7 +264,24 @@ def read_point_cloud(
     pts = pc.point["positions"].numpy().astype(np.float64)
     if declared is not None and pts.shape[0] != declared:
         raise ValueError(f"{path}: open3d read {pts.shape[0]} points, the header declares {declared}")
-    colors = colors_to_uint8(pc.point["colors"].numpy(), where=path) if "colors" in props else None
+    bad = ~np.isfinite(pts).all(axis=1)
+    keep = None
+    if bad.any():
+        if not drop_nonfinite:
+            raise ValueError(
+                f"{path}: {int(bad.sum())} of {len(pts)} points have NaN/inf coordinates (first at row "
+                f"{int(np.flatnonzero(bad)[0])}); clean the file or pass drop_nonfinite=True"
+            )
+        if bad.all():
+            raise ValueError(f"{path}: all {len(pts)} points have NaN/inf coordinates")
+        warnings.warn(f"{path}: dropped {int(bad.sum())} of {len(pts)} points with NaN/inf coordinates", UserWarning,
+                      stacklevel=2)
+        keep = ~bad
+        pts = pts[keep]
+    colors = None
+    if "colors" in props:
+        raw = pc.point["colors"].numpy()
+        colors = colors_to_uint8(raw if keep is None else raw[keep], where=path)
     labels = None
     if label_property is not None:
         if label_property not in props:
@@ -226,6 +291,8 @@ def read_point_cloud(
         lab = pc.point[label_property].numpy()
         if lab.ndim == 2 and lab.shape[1] == 1:
             lab = lab[:, 0]
+        if keep is not None and lab.ndim == 1:
+            lab = lab[keep]
         if lab.ndim != 1:
             raise ValueError(f"{path}: property {label_property!r} has shape {lab.shape}, expected one value per point")
         if np.issubdtype(lab.dtype, np.floating):
@@ -235,7 +302,9 @@ def read_point_cloud(
                 raise ValueError(f"{path}: property {label_property!r} holds non-integer values")
         labels = lab
     elif labels_path is not None:
-        labels = load_labels(labels_path, pts.shape[0])
+        labels = load_labels(labels_path, len(bad))
+        if keep is not None:
+            labels = labels[keep]
     return CloudData(points=pts, colors=colors, labels=labels, properties=props, path=path)
 
 

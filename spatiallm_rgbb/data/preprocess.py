@@ -42,7 +42,8 @@ DEFAULT_NUM_BINS = 1280
 
 def grid_size_for(num_bins: int = DEFAULT_NUM_BINS) -> float:
     """Host grid size in metres: 32 m / num_bins (1280 bins -> 0.025 m)."""
-    if int(num_bins) != num_bins or num_bins < 1:
+    if isinstance(num_bins, bool) or not isinstance(num_bins, (int, float, np.integer, np.floating)) \
+            or not np.isfinite(num_bins) or int(num_bins) != num_bins or num_bins < 1:
         raise ValueError(f"num_bins must be a positive integer, got {num_bins!r}")
     return (WORLD_EXTENT_M - 0.0) / int(num_bins)
 
@@ -100,8 +101,8 @@ def _check_points(points: np.ndarray, where: str) -> np.ndarray:
         raise ValueError(f"{where}: points must have shape (N, 3), got {p.shape}")
     if p.shape[0] == 0:
         raise ValueError(f"{where}: the point cloud is empty (0 points)")
-    if not np.issubdtype(p.dtype, np.number):
-        raise ValueError(f"{where}: points must be numeric, got dtype {p.dtype}")
+    if p.dtype.kind not in "iuf":
+        raise ValueError(f"{where}: points must be real numbers, got dtype {p.dtype}")
     return p.astype(np.float64, copy=True)
 
 
@@ -147,8 +148,10 @@ def preprocess_point_cloud(
     n = p.shape[0]
     if rule not in VOXEL_RULES:
         raise ValueError(f"voxel rule must be one of {VOXEL_RULES}, got {rule!r}")
-    if not 0.0 < float(intensity) <= 1.0:
-        raise ValueError(f"intensity must be in (0, 1], got {intensity}")
+    if isinstance(intensity, bool) or not isinstance(intensity, (int, float, np.integer, np.floating)) \
+            or not 0.0 < float(intensity) <= 1.0:
+        raise ValueError(f"intensity must be a number in (0, 1], got {intensity!r}")
+    grid_size_for(num_bins)
     if groups is not None and codes is not None:
         raise ValueError("give groups or codes, not both")
 
@@ -156,6 +159,8 @@ def preprocess_point_cloud(
         c = np.zeros((n, 3), dtype=np.float64)
     else:
         c = np.asarray(colors)
+        if c.dtype.kind not in "iuf":
+            raise ValueError(f"{where}: colours must be numbers on the 0..255 scale, got dtype {c.dtype}")
         if c.shape != (n, 3):
             raise ValueError(f"{where}: colours have shape {c.shape}, expected ({n}, 3) to match the points")
         c = c.astype(np.float64)
@@ -167,7 +172,10 @@ def preprocess_point_cloud(
             )
 
     if codes is not None:
-        k = np.asarray(codes, dtype=np.float64)
+        k = np.asarray(codes)
+        if k.dtype.kind not in "iuf":
+            raise ValueError(f"{where}: codes must be numbers, got dtype {k.dtype}")
+        k = k.astype(np.float64)
         if k.shape != (n, 3):
             raise ValueError(f"{where}: codes have shape {k.shape}, expected ({n}, 3) to match the points")
         validate_codes(k, where=f"{where} codes")
@@ -175,6 +183,8 @@ def preprocess_point_cloud(
         point_intensity = np.where(g > 0, k.max(axis=1), 1.0)
     elif groups is not None:
         g = np.asarray(groups)
+        if g.dtype.kind not in "iuf":
+            raise ValueError(f"{where}: group ids must be integers 0..3, got dtype {g.dtype}")
         if g.shape != (n,):
             raise ValueError(f"{where}: {g.shape[0] if g.ndim else 'scalar'} group labels for {n} points; "
                              f"expected shape ({n},)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import glob
+import math
 import os
 from collections import Counter
 from typing import Mapping, Optional, Sequence, Union
@@ -10,7 +11,7 @@ from typing import Mapping, Optional, Sequence, Union
 import numpy as np
 
 from ..layout.entities import Bbox
-from .inputs import load_layout, read_label_mapping
+from .inputs import check_folder, check_threshold, load_layout, read_label_mapping, scene_file
 from .iou import MINIMUM_SCALE, box_iou_matrix, with_minimum_scale
 from .matching import match
 from .metrics import map_box_classes
@@ -21,6 +22,17 @@ DEFAULT_INTENSITIES: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25)
 def intensity_key(s: float) -> str:
     """``"1"``, ``"0.75"``, ...: the key of an intensity in the result."""
     return f"{float(s):g}"
+
+
+def _finite(value: object, what: str) -> float:
+    """``float(value)`` if finite, else ``ValueError`` naming ``what``."""
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a number, got {value!r}") from None
+    if isinstance(value, bool) or not math.isfinite(number):
+        raise ValueError(f"{what} must be a finite number, got {value!r}")
+    return number
 
 
 def _intensity_dir(root: str, s: float) -> str:
@@ -75,31 +87,53 @@ def evaluate_controllability(
     non-target FP), ``precision`` (pooled TP / pooled predicted boxes; None without predictions),
     ``delta_fp`` = fp_per_scene - fp_per_scene at ``reference`` and ``precision_drop`` = precision at
     ``reference`` - precision (None when the reference is not in the sweep).
+
+    Raises (before any scene is scored) ``ValueError`` for an ``iou_threshold`` outside (0, 1], a
+    non-finite intensity / reference / minimum scale, or a scene id resolving outside its folder;
+    ``FileNotFoundError`` / ``NotADirectoryError`` naming a folder argument that is not a folder or a
+    missing target / ground-truth file; ``ValueError`` for a target file without exactly one box.
     """
-    intensities = [float(s) for s in intensities]
+    iou_threshold = check_threshold(iou_threshold, "iou_threshold")
+    intensities = [_finite(s, "intensities entry") for s in intensities]
     if not intensities:
         raise ValueError("intensities must list at least one value")
-    if isinstance(pred_dirs, str):
+    reference = _finite(reference, "reference")
+    minimum_scale = _finite(minimum_scale, "minimum_scale")
+    if minimum_scale < 0:
+        raise ValueError(f"minimum_scale must be >= 0, got {minimum_scale!r}")
+    check_folder(target_dir, "target_dir")
+    if gt_dir is not None:
+        check_folder(gt_dir, "gt_dir")
+    if isinstance(pred_dirs, (str, os.PathLike)):
+        pred_dirs = check_folder(os.fspath(pred_dirs), "pred_root")
         folders = {s: _intensity_dir(pred_dirs, s) for s in intensities}
     else:
-        given = {float(k): v for k, v in pred_dirs.items()}
+        given = {_finite(k, "pred_dirs key"): v for k, v in pred_dirs.items()}
         lacking = [s for s in intensities if s not in given]
         if lacking:
             raise ValueError(f"pred_dirs has no folder for intensities {lacking}; it has {sorted(given)}")
-        folders = {s: given[s] for s in intensities}
+        folders = {s: check_folder(given[s], f"prediction folder of intensity {s:g}") for s in intensities}
     class_map = read_label_mapping(label_mapping, label_from, label_to) if label_mapping else None
     if scene_ids is None:
-        scene_ids = sorted(os.path.splitext(os.path.basename(p))[0] for p in glob.glob(os.path.join(target_dir, "*.txt")))
+        scene_ids = sorted(os.path.splitext(os.path.basename(p))[0] for p in glob.glob(os.path.join(glob.escape(target_dir), "*.txt")))
         if not scene_ids:
             raise FileNotFoundError(f"no target files <scene_id>.txt in {target_dir!r}")
     scene_ids = list(scene_ids)
+    if not scene_ids:
+        raise ValueError("scene_ids lists no scenes")
+    for sid in scene_ids:  # every id checked against every folder before the work
+        scene_file(target_dir, sid, "target_dir")
+        if gt_dir is not None:
+            scene_file(gt_dir, sid, "gt_dir")
+        for s in intensities:
+            scene_file(folders[s], sid, f"prediction folder of intensity {s:g}")
 
     unmapped: Counter = Counter()
     targets: dict[str, Bbox] = {}
     gts: dict[str, list[Bbox]] = {}
     parse_warnings: list[dict] = []
     for sid in scene_ids:
-        path = os.path.join(target_dir, f"{sid}.txt")
+        path = scene_file(target_dir, sid, "target_dir")
         lay = load_layout(path)
         if lay is None:
             raise FileNotFoundError(f"target file {path!r} does not exist")
@@ -111,7 +145,7 @@ def evaluate_controllability(
             )
         targets[sid] = with_minimum_scale(boxes, minimum_scale)[0]
         if gt_dir is not None:
-            gpath = os.path.join(gt_dir, f"{sid}.txt")
+            gpath = scene_file(gt_dir, sid, "gt_dir")
             glay = load_layout(gpath)
             if glay is None:
                 raise FileNotFoundError(f"ground-truth file {gpath!r} does not exist")
@@ -122,7 +156,7 @@ def evaluate_controllability(
         hits = successes = fp_total = tp_total = pred_total = 0
         missing: list[str] = []
         for sid in scene_ids:
-            path = os.path.join(folders[s], f"{sid}.txt")
+            path = scene_file(folders[s], sid, f"prediction folder of intensity {s:g}")
             lay = load_layout(path)
             if lay is None:
                 missing.append(sid)

@@ -1,6 +1,7 @@
 """SpatialLM-protocol evaluation: per-class F1 at IoU 0.25 / 0.5, Miss@0.25, means.
 
-:func:`evaluate` takes the same inputs as SpatialLM's ``eval.py`` (metadata CSV, GT and prediction
+:func:`run_evaluation` (and :func:`spatiallm_rgbb.eval.pipeline.evaluate` on top of it) takes the same
+inputs as SpatialLM's ``eval.py`` (metadata CSV, GT and prediction
 folders of ``<id>.txt`` layouts, optional label mapping) and reproduces its numbers:
 
 * layout classes wall/door/window: walls with an xy extent <= 1e-6 m are left out, and so are
@@ -21,7 +22,6 @@ raised to the minimum scale.
 
 from __future__ import annotations
 
-import os
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Mapping, Optional, Sequence
@@ -29,8 +29,9 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 
 from ..layout.categories import LAYOUT_CLASSES, SPATIALLM_EVAL_20
-from ..layout.entities import Bbox, Layout
-from .inputs import load_layout, read_label_mapping, read_metadata
+from ..layout.entities import Bbox
+from ..layout.scene import Layout
+from .inputs import check_folder, check_thresholds, load_layout, scene_file
 from .iou import (
     DISTANCE_TOLERANCE,
     MINIMUM_SCALE,
@@ -143,17 +144,27 @@ def run_evaluation(
     names; others are reported as not evaluated), else every class name found in the ground truth.
     Without a mapping, given ``box_classes`` are normalised ``_`` -> space like the box names.
 
-    Raises ``FileNotFoundError`` listing the scenes whose GT file is missing. Missing prediction
-    files are evaluated as empty predictions and listed in ``reports["missing_predictions"]``.
+    Raises (before any scene is scored) ``FileNotFoundError`` / ``NotADirectoryError`` when
+    ``gt_dir`` or ``pred_dir`` is not a folder, ``ValueError`` for a threshold outside (0, 1], a scene
+    id that resolves outside the folders, or when not one scene has a prediction file (a wrong
+    ``pred_dir`` would otherwise score 0 everywhere), and ``FileNotFoundError`` listing the scenes
+    whose GT file is missing. Missing prediction files of some scenes are evaluated as empty
+    predictions and listed in ``reports["missing_predictions"]``. Malformed lines (including NaN/inf
+    numbers and negative sizes) are skipped and listed in ``reports["parse_warnings"]`` with file
+    and line.
     """
-    thresholds = tuple(float(t) for t in thresholds)
-    if not thresholds:
-        raise ValueError("thresholds must list at least one IoU threshold")
+    thresholds = check_thresholds(thresholds)
+    check_folder(gt_dir, "gt_dir")
+    check_folder(pred_dir, "pred_dir")
+    scene_ids = list(scene_ids)
+    if not scene_ids:
+        raise ValueError("scene_ids lists no scenes")
+    paths = {sid: (scene_file(gt_dir, sid, "gt_dir"), scene_file(pred_dir, sid, "pred_dir")) for sid in scene_ids}
     gts: dict[str, Layout] = {}
     preds: dict[str, Layout] = {}
     missing_gt, missing_pred, parse_warnings = [], [], []
     for sid in scene_ids:
-        gt_path, pred_path = os.path.join(gt_dir, f"{sid}.txt"), os.path.join(pred_dir, f"{sid}.txt")
+        gt_path, pred_path = paths[sid]
         gt = load_layout(gt_path)
         if gt is None:
             missing_gt.append(sid)
@@ -172,6 +183,11 @@ def run_evaluation(
         raise FileNotFoundError(
             f"{len(missing_gt)} scene(s) listed in the metadata have no ground-truth file in {gt_dir!r}: "
             f"{missing_gt[:10]}{' ...' if len(missing_gt) > 10 else ''}"
+        )
+    if len(missing_pred) == len(scene_ids):
+        raise ValueError(
+            f"pred_dir {pred_dir!r} holds no prediction file for any of the {len(scene_ids)} scene(s) "
+            f"(expected <scene_id>.txt, e.g. {paths[scene_ids[0]][1]!r}); is it the right folder?"
         )
 
     unmapped = {"pred": Counter(), "gt": Counter()}
@@ -294,71 +310,3 @@ def class_mean(per_class: Mapping[str, Mapping], names: Sequence[str], threshold
             out[key] = float(np.mean(values)) if values else None
             out[f"num_classes_{key}"] = len(values)
     return out
-
-
-def evaluate(
-    metadata_csv: str,
-    gt_dir: str,
-    pred_dir: str,
-    label_mapping: Optional[str] = None,
-    label_from: str = "spatiallm59",
-    label_to: str = "spatiallm20",
-    corrected_distance: bool = False,
-    corrected_box_z: bool = False,
-    box_classes: Optional[Sequence[str]] = None,
-    thresholds: Sequence[float] = DEFAULT_THRESHOLDS,
-    point_counts: Optional[Mapping[str, int]] = None,
-    slices: bool = True,
-    verbose: bool = True,
-    return_run: bool = False,
-):
-    """Evaluate predictions against ground truth with SpatialLM's protocol (see the module docstring).
-
-    Args:
-        metadata_csv: CSV with an ``id`` column (and optionally a point-count column
-            ``num_points``/``point_count``/``n_points`` for the low-support slice).
-        gt_dir, pred_dir: folders of ``<id>.txt`` layouts (metres).
-        label_mapping: TSV mapping ``label_from`` -> ``label_to`` names (SpatialLM's
-            ``benchmark_categories.tsv``); ``None`` evaluates class names as written (``_`` -> space).
-        corrected_distance: use |plane distance| (the official script's test is signed).
-        corrected_box_z: use the true z intervals of boxes (the official ``bbox`` z overlap is shifted).
-        box_classes: classes to evaluate; default SpatialLM's 20 with a mapping, else all GT classes.
-        thresholds: IoU thresholds; 0.25 and 0.5 by default (more for F1-vs-IoU curves).
-        point_counts: ``{scene_id: points}``, overrides the metadata column, for the low-support slice.
-        slices: add failure-mode slices (:mod:`.slices`) under ``"slices"``.
-        verbose: print the tables and the input reports.
-        return_run: also return the :class:`EvalRun` (``(result, run)``).
-
-    Returns:
-        dict (JSON-serialisable): ``per_class[name]["f1@0.25" | "f1@0.5" | "miss@0.25" | ...]``,
-        ``mean["layout" | "boxes"]``, ``num_scenes``, ``layout_classes``, ``box_classes``,
-        ``settings``, the reports (``missing_predictions``, ``parse_warnings``, ``unknown_classes``,
-        ``excluded_layout``, ``degenerate_planes``, ``raised_to_minimum_scale``) and ``slices``.
-    """
-    rows = read_metadata(metadata_csv)
-    scene_ids = [r["id"] for r in rows]
-    class_map = read_label_mapping(label_mapping, label_from, label_to) if label_mapping else None
-    run = run_evaluation(
-        scene_ids, gt_dir, pred_dir, class_map, box_classes, thresholds, corrected_distance, corrected_box_z
-    )
-    run.settings.update({"label_from": label_from, "label_to": label_to, "metadata": str(metadata_csv)})
-    duplicates = sorted(k for k, n in Counter(scene_ids).items() if n > 1)
-    run.reports["duplicate_scene_ids"] = duplicates  # evaluated once per row, as the official script does
-
-    result = summarize(run)
-    result.update({
-        "layout_classes": list(run.layout_classes),
-        "box_classes": list(run.box_classes),
-        "settings": run.settings,
-        **run.reports,
-    })
-    if slices:
-        from .slices import compute_slices, point_counts_from_metadata
-
-        counts = dict(point_counts) if point_counts is not None else point_counts_from_metadata(rows)
-        result["slices"] = compute_slices(run, counts)
-    if verbose:
-        from .report import print_report
-
-        print_report(result)
-    return (result, run) if return_run else result

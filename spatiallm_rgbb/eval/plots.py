@@ -7,7 +7,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ..layout.entities import Layout
+from ..layout.scene import Layout
 from .metrics import metric_key
 
 

@@ -1,5 +1,5 @@
-"""SpatialLM layout entities (walls, doors, windows, boxes), the ``Layout`` container and the
-discretization that maps metric values to the model's integer bins.
+"""SpatialLM layout entities (walls, doors, windows, boxes) and the discretization that maps metric
+values to the model's integer bins (the container is :class:`~spatiallm_rgbb.layout.scene.Layout`).
 
 Units: metres for positions/sizes, radians for ``Bbox.angle_z``; z is up. Values keep the number type
 they were given (``int`` for discretized bins, ``float`` for metric values) so that text written by
@@ -12,6 +12,11 @@ Ranges: world positions (0, 32) m, wall height/thickness and opening height (0, 
 (0, 25.6) m, box scale (0, 20) m, box angle (-6.2832, 6.2832) rad. SpatialLM's point grid size is
 ``32 / num_bins`` m (num_bins = 1280 gives 0.025 m). Predictions come out in the frame of the
 positively shifted input cloud; :meth:`Layout.translate` by the cloud's minimum corner moves them back.
+
+Validation (every constructor): each number must be finite (``ValueError`` naming the field for NaN/inf)
+and a bool or non-numeric text is refused (``TypeError`` / ``ValueError``); sizes (wall ``height`` and
+``thickness``, opening ``width`` and ``height``, box ``scale_x/y/z``) must be >= 0 (``ValueError``). The
+text parser turns these errors into skipped, reported lines (or raises them with ``strict=True``).
 """
 
 from __future__ import annotations
@@ -67,7 +72,10 @@ def undiscretize_value(bin_value: Number, preset: str, num_bins: int) -> float:
 
 
 def _number(value: object, name: str) -> Number:
-    """Coerce to ``int`` (kept for integer input) or ``float``; bools and strings of garbage rejected."""
+    """Coerce to ``int`` (kept for integer input) or a finite ``float``.
+
+    Raises ``TypeError`` for bools and non-numbers, ``ValueError`` naming ``name`` for text that is
+    not a number and for NaN/inf."""
     if isinstance(value, bool):
         raise TypeError(f"{name}: expected a number, got bool {value!r}")
     if isinstance(value, (int, np.integer)):
@@ -77,8 +85,38 @@ def _number(value: object, name: str) -> Number:
         try:
             return int(text)
         except ValueError:
-            return float(text)  # raises ValueError naming the text
-    return float(value)  # type: ignore[arg-type]
+            pass
+        try:
+            number = float(text)
+        except ValueError:
+            raise ValueError(f"{name}: {value!r} is not a number") from None
+    else:
+        try:
+            number = float(value)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise TypeError(f"{name}: expected a number, got {type(value).__name__}") from None
+    if not math.isfinite(number):
+        raise ValueError(f"{name}: {value!r} is not a finite number")
+    return number
+
+
+def _entity_id(value: object, name: str) -> int:
+    """An entity id: an int (or integral text); ``TypeError`` / ``ValueError`` naming ``name``."""
+    number = _number(value, name)
+    if isinstance(number, float):
+        if not number.is_integer():
+            raise ValueError(f"{name}: {value!r} is not an integer")
+        return int(number)
+    return number
+
+
+def _check_sizes(entity: object, names: Sequence[str]) -> None:
+    """``ValueError`` naming the entity and field when a size is negative."""
+    for name in names:
+        value = getattr(entity, name)
+        if value < 0:
+            label = f"{entity.entity_label}_{entity.id}"  # type: ignore[attr-defined]
+            raise ValueError(f"{label}.{name} is a size and must be >= 0, got {value!r}")
 
 
 def _fmt(value: Number) -> str:
@@ -86,7 +124,7 @@ def _fmt(value: Number) -> str:
     return str(value) if isinstance(value, int) else repr(float(value))
 
 
-def _rot_z(angle: float) -> np.ndarray:
+def rotation_z(angle: float) -> np.ndarray:
     """(3, 3) rotation about +z by ``angle`` radians."""
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -117,6 +155,8 @@ class _Entity:
         off = np.asarray(offset, dtype=float).reshape(-1)
         if off.shape != (3,):
             raise ValueError(f"translate offset must have 3 values (x, y, z), got shape {off.shape}")
+        if not np.all(np.isfinite(off)):
+            raise ValueError(f"translate offset must be finite, got {off.tolist()}")
         for triple in self._xyz_fields:
             for name, delta in zip(triple, off):
                 setattr(self, name, getattr(self, name) + float(delta))
@@ -144,9 +184,10 @@ class Wall(_Entity):
     _xyz_fields: ClassVar[tuple[tuple[str, str, str], ...]] = (("ax", "ay", "az"), ("bx", "by", "bz"))
 
     def __post_init__(self) -> None:
-        self.id = int(self.id)
+        self.id = _entity_id(self.id, "wall.id")
         for f in fields(self)[1:]:
             setattr(self, f.name, _number(getattr(self, f.name), f"wall.{f.name}"))
+        _check_sizes(self, ("height", "thickness"))
 
     @property
     def length(self) -> float:
@@ -190,10 +231,11 @@ class Door(_Entity):
     _xyz_fields: ClassVar[tuple[tuple[str, str, str], ...]] = (("position_x", "position_y", "position_z"),)
 
     def __post_init__(self) -> None:
-        self.id = int(self.id)
-        self.wall_id = int(self.wall_id)
+        self.id = _entity_id(self.id, f"{self.entity_label}.id")
+        self.wall_id = _entity_id(self.wall_id, f"{self.entity_label}.wall_id")
         for f in fields(self)[2:]:
             setattr(self, f.name, _number(getattr(self, f.name), f"{self.entity_label}.{f.name}"))
+        _check_sizes(self, ("width", "height"))
 
     @property
     def center(self) -> np.ndarray:
@@ -236,7 +278,8 @@ class Window(Door):
 @dataclass
 class Bbox(_Entity):
     """An oriented box: centre (metres), rotation ``angle_z`` (radians) about +z, full extents
-    ``scale_x/y/z`` (metres) along its own axes. Scales are stored as absolute values (SpatialLM)."""
+    ``scale_x/y/z`` (metres, >= 0) along its own axes. A negative scale is a ``ValueError`` (SpatialLM
+    would store its absolute value, which scores a box of the wrong sign as a perfect match)."""
 
     id: int
     class_name: str
@@ -256,11 +299,12 @@ class Bbox(_Entity):
     _xyz_fields: ClassVar[tuple[tuple[str, str, str], ...]] = (("position_x", "position_y", "position_z"),)
 
     def __post_init__(self) -> None:
-        self.id = int(self.id)
-        self.class_name = str(self.class_name)
+        self.id = _entity_id(self.id, "bbox.id")
+        if not isinstance(self.class_name, str):
+            raise TypeError(f"bbox_{self.id}.class_name: expected str, got {type(self.class_name).__name__}")
         for f in fields(self)[2:]:
             setattr(self, f.name, _number(getattr(self, f.name), f"bbox.{f.name}"))
-        self.scale_x, self.scale_y, self.scale_z = abs(self.scale_x), abs(self.scale_y), abs(self.scale_z)
+        _check_sizes(self, ("scale_x", "scale_y", "scale_z"))
 
     @property
     def center(self) -> np.ndarray:
@@ -274,7 +318,7 @@ class Bbox(_Entity):
 
     def rotation(self) -> np.ndarray:
         """(3, 3) rotation matrix about +z by ``angle_z``."""
-        return _rot_z(float(self.angle_z))
+        return rotation_z(float(self.angle_z))
 
     def corners(self) -> np.ndarray:
         """(8, 3) corners: bottom face (-x-y, +x-y, +x+y, -x+y in the box frame) then the top face
@@ -323,124 +367,3 @@ class ParseWarning(NamedTuple):
 
 
 Opening = Union[Door, Window]
-
-
-@dataclass
-class Layout:
-    """A scene: lists of walls, doors, windows and boxes, plus parse warnings and the text's source."""
-
-    walls: list[Wall] = field(default_factory=list)
-    doors: list[Door] = field(default_factory=list)
-    windows: list[Window] = field(default_factory=list)
-    bboxes: list[Bbox] = field(default_factory=list)
-    warnings: list[ParseWarning] = field(default_factory=list)
-    source: Optional[str] = None
-
-    # -- text ------------------------------------------------------------------------------------
-    @classmethod
-    def from_text(cls, text: str, source: Optional[str] = None, warn: bool = True) -> "Layout":
-        """Parse SpatialLM layout text; see :func:`spatiallm_rgbb.layout.text.parse_layout`."""
-        from .text import parse_layout
-
-        return parse_layout(text, source=source, warn=warn)
-
-    @classmethod
-    def from_file(cls, path: str, warn: bool = True) -> "Layout":
-        """Read and parse a layout ``.txt`` file (UTF-8); warnings name the file."""
-        with open(path, "r", encoding="utf-8") as fh:
-            return cls.from_text(fh.read(), source=str(path), warn=warn)
-
-    def to_text(self) -> str:
-        """SpatialLM's text: walls, doors, windows, boxes, one per line, joined by newlines."""
-        return "\n".join(e.to_text() for e in self.entities())
-
-    # -- access ----------------------------------------------------------------------------------
-    def entities(self) -> list:
-        """All entities in SpatialLM's order: walls, doors, windows, boxes."""
-        return [*self.walls, *self.doors, *self.windows, *self.bboxes]
-
-    def copy(self) -> "Layout":
-        """Deep copy."""
-        return copy.deepcopy(self)
-
-    def wall_lookup(self) -> dict[int, Wall]:
-        """``{wall.id: wall}`` (a repeated id maps to the last wall with it, as in SpatialLM)."""
-        return {w.id: w for w in self.walls}
-
-    def wall_of(self, opening: Opening) -> Optional[Wall]:
-        """The wall a door/window is attached to, or ``None`` when no wall has its ``wall_id``."""
-        return self.wall_lookup().get(opening.wall_id)
-
-    def opening_corners(self, opening: Opening) -> np.ndarray:
-        """(4, 3) rectangle of a door/window in its wall's plane; ``KeyError`` if the wall is missing."""
-        wall = self.wall_of(opening)
-        if wall is None:
-            raise KeyError(
-                f"{opening.entity_label}_{opening.id} refers to wall_{opening.wall_id}, which is not in this layout"
-            )
-        return opening.corners(wall)
-
-    def box_corners(self) -> np.ndarray:
-        """(N, 8, 3) corners of all boxes (N = len(bboxes)), order as :meth:`Bbox.corners`."""
-        if not self.bboxes:
-            return np.zeros((0, 8, 3))
-        return box_corners(
-            np.array([b.center for b in self.bboxes]),
-            np.array([b.scale for b in self.bboxes]),
-            np.array([float(b.angle_z) for b in self.bboxes]),
-        )
-
-    def to_boxes(self) -> list[dict]:
-        """SpatialLM's ``Layout.to_boxes`` view: one dict per entity with ``id``, ``class``
-        (wall/door/window/bbox), ``label`` (class name for boxes), ``center`` (3,), ``rotation`` (3, 3)
-        and ``scale`` (3,). Walls have zero thickness and their centre at half height; ids are offset
-        by 1000 (doors), 2000 (windows), 3000 (boxes); openings whose wall is missing are left out."""
-        out: list[dict] = []
-        lookup: dict[int, tuple[Wall, float]] = {}
-        for w in self.walls:
-            a = np.array([w.ax, w.ay, w.az], dtype=float)
-            b = np.array([w.bx, w.by, w.bz], dtype=float)
-            angle = math.atan2(b[1] - a[1], b[0] - a[0])
-            lookup[w.id] = (w, angle)
-            out.append({
-                "id": w.id, "class": "wall", "label": "wall",
-                "center": (a + b) * 0.5 + np.array([0.0, 0.0, 0.5 * w.height]),
-                "rotation": _rot_z(angle),
-                "scale": np.array([np.linalg.norm(a - b), 0.0, w.height], dtype=float),
-            })
-        for o in [*self.doors, *self.windows]:
-            if o.wall_id not in lookup:
-                continue
-            wall, angle = lookup[o.wall_id]
-            prefix = 1000 if o.entity_label == "door" else 2000
-            out.append({
-                "id": o.id + prefix, "class": o.entity_label, "label": o.entity_label,
-                "center": o.center, "rotation": _rot_z(angle),
-                "scale": np.array([o.width, wall.thickness, o.height], dtype=float),
-            })
-        for b in self.bboxes:
-            out.append({
-                "id": b.id + 3000, "class": "bbox", "label": b.class_name,
-                "center": b.center, "rotation": b.rotation(), "scale": b.scale,
-            })
-        return out
-
-    # -- transforms (in place, return self) ------------------------------------------------------
-    def translate(self, offset: Sequence[float]) -> "Layout":
-        """In place: move every entity by ``offset`` (3,) metres; returns ``self``. Use the input
-        cloud's minimum corner to bring SpatialLM predictions back to the input frame."""
-        for e in self.entities():
-            e.translate(offset)
-        return self
-
-    def discretize(self, num_bins: int) -> "Layout":
-        """In place: metric values -> integer bins; returns ``self``."""
-        for e in self.entities():
-            e.discretize(num_bins)
-        return self
-
-    def undiscretize(self, num_bins: int) -> "Layout":
-        """In place: integer bins -> metric values; returns ``self``."""
-        for e in self.entities():
-            e.undiscretize(num_bins)
-        return self

@@ -21,7 +21,16 @@ are skipped, with the same values:
 Unlike SpatialLM, nothing is dropped silently: every skipped line (and every line with ignored
 values or a missing ``)``) becomes a :class:`~spatiallm_rgbb.layout.entities.ParseWarning`
 ``(line_number, line, reason)`` in ``layout.warnings`` and, unless ``warn=False``, a
-``warnings.warn`` naming the source and the 1-based line number. Blank lines are ignored.
+``warnings.warn`` naming the source and the 1-based line number. Blank lines are ignored. Beyond
+SpatialLM, a line is also skipped when a number is NaN or infinite or a size (wall height/thickness,
+opening width/height, box scale) is negative: those would silently never match or, with SpatialLM's
+``abs``, match a box of the wrong sign.
+
+Errors (the documented ones; nothing else is raised for any ``str`` input):
+
+* ``TypeError`` when ``text`` is not a ``str``;
+* :class:`LayoutParseError` (a ``ValueError``) with ``strict=True`` at the first line that would give a
+  warning; it names the source, the line number and the reason, and keeps them as attributes.
 """
 
 from __future__ import annotations
@@ -29,13 +38,25 @@ from __future__ import annotations
 import warnings
 from typing import Optional
 
-from .entities import Bbox, Door, Layout, ParseWarning, Wall, Window
+from .entities import Bbox, Door, ParseWarning, Wall, Window
 
 _N_VALUES = {"wall": 8, "door": 6, "window": 6, "bbox": 8}
 
 
 class LayoutParseWarning(UserWarning):
     """Emitted for each layout text line that was skipped or only partly used."""
+
+
+class LayoutParseError(ValueError):
+    """A layout text that cannot be read: ``source`` (file or None), ``line_number`` (1-based or None),
+    ``line`` and ``reason``."""
+
+    def __init__(
+        self, message: str, source: Optional[str] = None, line_number: Optional[int] = None,
+        line: Optional[str] = None, reason: Optional[str] = None,
+    ) -> None:
+        super().__init__(message)
+        self.source, self.line_number, self.line, self.reason = source, line_number, line, reason
 
 
 def _parse_line(line: str, wall_ids: set[int]) -> tuple[object, list[str]]:
@@ -80,15 +101,23 @@ def _parse_line(line: str, wall_ids: set[int]) -> tuple[object, list[str]]:
     return Bbox(entity_id, params[0], *params[1:8]), notes
 
 
-def parse_layout(text: str, source: Optional[str] = None, warn: bool = True) -> Layout:
-    """Parse SpatialLM layout text into a :class:`Layout` (see the module docstring for the rules).
+def parse_entities(
+    text: str, source: Optional[str] = None, warn: bool = True, strict: bool = False
+) -> tuple[list[Wall], list[Door], list[Window], list[Bbox], list[ParseWarning]]:
+    """Parse layout text line by line -> ``(walls, doors, windows, bboxes, warnings)`` in file order.
 
-    ``source`` (e.g. a file path) is stored on the layout and named in warnings. Line numbers are
-    1-based lines of ``text`` split on ``\\n``.
+    ``source`` (e.g. a file path) is named in warnings and errors; line numbers are 1-based lines of
+    ``text`` split on ``\\n``. ``strict=True`` raises :class:`LayoutParseError` instead of a warning.
+    :meth:`spatiallm_rgbb.layout.scene.Layout.from_text` wraps the result in a ``Layout``.
     """
     if not isinstance(text, str):
         raise TypeError(f"layout text must be str, got {type(text).__name__}")
-    layout = Layout(source=source)
+    where = source if source is not None else "<layout text>"
+    walls: list[Wall] = []
+    doors: list[Door] = []
+    windows: list[Window] = []
+    bboxes: list[Bbox] = []
+    notes_out: list[ParseWarning] = []
     wall_ids: set[int] = set()
     for number, line in enumerate(text.split("\n"), start=1):
         if not line.strip():
@@ -100,21 +129,18 @@ def parse_layout(text: str, source: Optional[str] = None, warn: bool = True) -> 
         if entity is None:
             notes = [n if n.startswith("skipped") else f"skipped: {n}" for n in notes]
         elif isinstance(entity, Wall):
-            layout.walls.append(entity)
+            walls.append(entity)
         elif isinstance(entity, Window):
-            layout.windows.append(entity)
+            windows.append(entity)
         elif isinstance(entity, Door):
-            layout.doors.append(entity)
+            doors.append(entity)
         else:
-            layout.bboxes.append(entity)  # type: ignore[arg-type]
+            bboxes.append(entity)  # type: ignore[arg-type]
         for note in notes:
-            layout.warnings.append(ParseWarning(number, line, note))
+            message = f"{where}:{number}: {note}: {line.strip()!r}"
+            if strict:
+                raise LayoutParseError(message, source=source, line_number=number, line=line, reason=note)
+            notes_out.append(ParseWarning(number, line, note))
             if warn:
-                where = source if source is not None else "<layout text>"
-                warnings.warn(f"{where}:{number}: {note}: {line.strip()!r}", LayoutParseWarning, stacklevel=3)
-    return layout
-
-
-def layout_to_text(layout: Layout) -> str:
-    """SpatialLM's text for ``layout`` (same as :meth:`Layout.to_text`)."""
-    return layout.to_text()
+                warnings.warn(message, LayoutParseWarning, stacklevel=4)
+    return walls, doors, windows, bboxes, notes_out

@@ -30,13 +30,34 @@ IGNORE_INDEX = -100
 
 
 def _rows(value: Any, where: str) -> torch.Tensor:
-    rows = (value if isinstance(value, torch.Tensor) else torch.as_tensor(np.asarray(value))).float()
+    """(N, 9 | 12) float32 rows of one scene; errors name ``where`` (shape, dtype, count, non-finite rows)."""
+    if isinstance(value, torch.Tensor):
+        arr = value.detach().cpu()
+        kind_ok = arr.dtype.is_floating_point
+    else:
+        try:
+            arr = np.asarray(value)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"{where}: point_cloud is not an array ({exc})") from None
+        kind_ok = arr.dtype.kind == "f"
+    if not kind_ok:
+        raise TypeError(
+            f"{where}: point_cloud must hold floating-point rows, got dtype {arr.dtype} (integer or bool rows would be "
+            "taken as exact values without a check; convert them explicitly)"
+        )
+    rows = torch.as_tensor(arr).float()
     if rows.ndim != 2 or rows.shape[1] not in (9, 12):
         raise ValueError(
             f"{where}: point_cloud must have shape (N, 9) or (N, 12) ([grid, xyz, rgb(, code)]), got {tuple(rows.shape)}"
         )
     if rows.shape[0] == 0:
         raise ValueError(f"{where}: point_cloud has 0 rows")
+    bad = ~torch.isfinite(rows).all(dim=1)
+    if bool(bad.any()):
+        raise ValueError(
+            f"{where}: {int(bad.sum())} of {rows.shape[0]} point_cloud rows have NaN/inf values (first at row "
+            f"{int(torch.nonzero(bad)[0, 0])}); NaN rows are the collator's padding, not sample data"
+        )
     return rows
 
 
@@ -85,6 +106,8 @@ class InMemorySceneDataset(Dataset):
     ):
         self.features: List[Dict[str, Any]] = []
         for i, s in enumerate(samples):
+            if not isinstance(s, Mapping):
+                raise TypeError(f"sample {i} must be a dict with 'point_cloud' and 'answer', got {type(s).__name__}")
             missing = [k for k in ("point_cloud", "answer") if k not in s]
             if missing:
                 raise ValueError(f"sample {i} lacks {missing}; a sample needs 'point_cloud' and 'answer'")
