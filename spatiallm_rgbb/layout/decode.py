@@ -12,7 +12,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .entities import Layout
+from .scene import Layout
 
 
 @dataclass
