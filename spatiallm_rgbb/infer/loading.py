@@ -24,7 +24,8 @@ from transformers import AutoModelForCausalLM, AutoTokenizer
 from ..adapter_io import CONFIG_NAME
 from ..models.registration import ensure_host_registered
 from ..train.lora import is_lora_bundle, load_lora_bundle
-from ..wrap import is_wrapped, wrap
+from ..containers import is_wrapped, wrapped_host_or_none
+from ..wrap import wrap
 
 PathLike = Union[str, os.PathLike]
 INFERENCE_DTYPES = ("auto", "float32", "bfloat16", "float16")
@@ -151,15 +152,13 @@ def _apply_adapter(model: nn.Module, adapter: Path) -> nn.Module:
 
 def find_host(model: nn.Module) -> nn.Module:
     """The host inside ``model``: the wrapped module when there is one (PEFT / DDP containers), else ``model``."""
-    for m in model.modules():
-        if is_wrapped(m):
-            return m
-    return model
+    host = wrapped_host_or_none(model)
+    return model if host is None else host
 
 
 def is_wrapped_model(model: nn.Module) -> bool:
     """Whether ``model`` (or the host inside a PEFT container) carries the RGBB adapter."""
-    return any(is_wrapped(m) for m in model.modules())
+    return is_wrapped(model)
 
 
 def num_bins_of(model: nn.Module) -> int:

@@ -29,12 +29,14 @@ import torch
 from torch import nn
 from transformers import AutoConfig, AutoModelForCausalLM, TrainerCallback
 
-from ..adapter_io import CONFIG_NAME, WEIGHTS_NAME, read_adapter, save_adapter
+from ..adapter_io import CONFIG_NAME, read_adapter, save_adapter
+from ..atomic_io import atomic_directory
 from ..config import RGBBConfig
 from ..models.registration import register_reference_host
 from ..module import PLUGIN_ATTR
+from ..containers import find_wrapped_host
+from ..plugin_state import PROJECTOR_PREFIX, load_plugin_state
 from ..wrap import get_plugin, unwrap, wrap
-from .callback import find_wrapped_host
 
 PathLike = Union[str, os.PathLike]
 ADAPTER_SUBDIR = "rgbb_adapter"
@@ -244,9 +246,11 @@ def adapter_from_checkpoint(
         if include_projector and not saved.meta.get("includes_projector"):
             raise ValueError(f"{saved_dir} was saved without the projector; pass include_projector=False")
         out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        for name in (CONFIG_NAME, WEIGHTS_NAME):
-            shutil.copyfile(saved_dir / name, out / name)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_directory(out) as tmp:  # config and weights swapped in together
+            for entry in sorted(saved_dir.iterdir()):
+                if entry.is_file():
+                    shutil.copyfile(entry, tmp / entry.name)
         return out
 
     if config is None:
@@ -262,27 +266,16 @@ def adapter_from_checkpoint(
     host = host_builder() if host_builder is not None else _host_from_checkpoint(ckpt)
     wrap(host, config)
     try:
-        plugin = get_plugin(host)
-        expected = plugin.state_dict()
-        missing, unexpected = sorted(set(expected) - set(own)), sorted(set(own) - set(expected))
-        if missing or unexpected:
-            raise ValueError(
-                f"{ckpt}: the {PLUGIN_ATTR}.* tensors do not fit this config: missing {missing}, unexpected {unexpected}"
-            )
-        for k, v in own.items():
-            if tuple(v.shape) != tuple(expected[k].shape):
-                raise ValueError(f"{ckpt}: {PLUGIN_ATTR}.{k} has shape {tuple(v.shape)}, expected {tuple(expected[k].shape)}")
-        plugin.load_state_dict(own, strict=True)
+        state = dict(own)
         if include_projector:
             attr = config.projector_attr
             proj = {k[len(attr) + 1:]: v for k, v in tensors.items() if k.startswith(attr + ".")}
-            projector = getattr(host, attr)
-            current = projector.state_dict()
-            if set(proj) != set(current):
-                raise ValueError(
-                    f"{ckpt}: projector tensors {sorted(proj)} do not match the host's projector {sorted(current)}"
-                )
-            projector.load_state_dict({k: v.to(current[k].dtype) for k, v in proj.items()}, strict=True)
+            if not proj:
+                raise ValueError(f"{ckpt}: the model weights hold no {attr}.* (projector) tensors; pass "
+                                 "include_projector=False to extract the adapter alone")
+            state.update({PROJECTOR_PREFIX + k: v for k, v in proj.items()})
+        with torch.no_grad():  # names, shapes, dtypes, finiteness and the projector keys are checked there
+            load_plugin_state(host, get_plugin(host), state, source=str(ckpt), strict=True)
         return save_adapter(host, out_dir, include_projector=include_projector)
     finally:
         unwrap(host)

@@ -38,9 +38,10 @@ import torch
 from torch import nn
 
 from ..adapter_io import save_adapter
+from ..atomic_io import atomic_directory, recover_directory
+from ..containers import find_wrapped_host, is_wrapped
 from ..module import PLUGIN_ATTR
-from ..wrap import get_plugin, is_wrapped, wrap
-from .callback import find_wrapped_host
+from ..wrap import get_plugin, wrap
 
 PathLike = Union[str, os.PathLike]
 
@@ -159,9 +160,7 @@ def save_lora_bundle(model: nn.Module, directory: PathLike) -> Path:
     if not isinstance(model, PeftModel):
         raise ValueError(f"expected the PEFT model returned by apply_lora, got {type(model).__name__}")
     out = Path(directory)
-    out.mkdir(parents=True, exist_ok=True)
-    model.save_pretrained(str(out / LORA_SUBDIR))
-    save_adapter(model, out / RGBB_SUBDIR, include_projector=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
     host = find_wrapped_host(model)
     projector_attr = get_plugin(host).config.projector_attr
     meta: Dict[str, Any] = {
@@ -173,7 +172,11 @@ def save_lora_bundle(model: nn.Module, directory: PathLike) -> Path:
         "projector_trained": any(p.requires_grad for p in getattr(host, projector_attr).parameters()),
         "base_model": getattr(getattr(host, "config", None), "_name_or_path", "") or "",
     }
-    (out / BUNDLE_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    # the three parts are swapped in together: after a kill the folder is the complete old or new bundle
+    with atomic_directory(out) as tmp:
+        model.save_pretrained(str(tmp / LORA_SUBDIR))
+        save_adapter(model, tmp / RGBB_SUBDIR, include_projector=True)
+        (tmp / BUNDLE_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return out
 
 
@@ -192,9 +195,15 @@ def load_lora_bundle(host: nn.Module, directory: PathLike, is_trainable: bool = 
     from peft import PeftModel
 
     root = Path(directory)
+    recover_directory(root)
     if not is_lora_bundle(root):
         raise FileNotFoundError(f"{root / BUNDLE_FILE} not found: {root} is not a bundle written by save_lora_bundle")
-    meta = json.loads((root / BUNDLE_FILE).read_text())
+    try:
+        meta = json.loads((root / BUNDLE_FILE).read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{root / BUNDLE_FILE}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("format_version", 0), int):
+        raise ValueError(f"{root / BUNDLE_FILE}: expected a JSON object with an integer format_version")
     if int(meta.get("format_version", -1)) > BUNDLE_FORMAT:
         raise ValueError(f"{root} has bundle format {meta.get('format_version')}; this version reads up to {BUNDLE_FORMAT}")
     if is_wrapped(host):
