@@ -1,4 +1,4 @@
-"""Tests of the pure-torch Sonata-like / Utonia-like encoders and their shared ops (models/point.py)."""
+"""Tests of the pure-torch Sonata-like / Utonia-like encoders and their shared ops (models/point/)."""
 
 from __future__ import annotations
 

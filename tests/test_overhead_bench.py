@@ -84,6 +84,62 @@ def test_make_input_reports_the_foreground_fraction_of_its_rows(tokenizer):
         bench.make_input(10, tokenizer)
 
 
+def test_prototype_agreement_is_one_for_identical_prototypes_and_drops_with_a_perturbation():
+    g = torch.Generator().manual_seed(0)
+    exact = torch.randn(3, 16, generator=g)
+    present = torch.tensor([True, False, True])
+    same = bench.prototype_agreement([(exact, present)], [(exact.clone(), present)])
+    assert same["cosine_per_group"] == pytest.approx([1.0, 1.0], abs=1e-6) and same["max_abs_diff"] == 0.0
+    other = exact.clone()
+    other[2, 5] += 0.5  # group 2 moves, group 0 does not; group 1 is absent and must not count
+    other[1] += 100.0
+    moved = bench.prototype_agreement([(exact, present)], [(other, present)])
+    assert len(moved["cosine_per_group"]) == 2
+    assert moved["cosine_per_group"][0] == pytest.approx(1.0, abs=1e-6)
+    assert moved["cosine_per_group"][1] < 1.0 - 1e-4 and moved["cosine_min"] == moved["cosine_per_group"][1]
+    assert moved["max_abs_diff"] == pytest.approx(0.5)
+    assert bench.prototype_agreement([(exact, torch.zeros(3, dtype=torch.bool))], [(other, present)])["cosine_min"] is None
+
+
+def test_cross_group_cosine_is_the_largest_between_two_present_groups():
+    e = torch.eye(3, 4)
+    protos = torch.stack([e[0], e[0] + 0.1 * e[1], e[2]])  # groups 0 and 1 nearly parallel, 2 orthogonal to both
+    both = bench.cross_group_cosine([(protos, torch.tensor([True, True, True]))])
+    assert both == pytest.approx(float(torch.nn.functional.cosine_similarity(protos[0], protos[1], dim=0)))
+    assert bench.cross_group_cosine([(protos, torch.tensor([True, False, True]))]) == pytest.approx(0.0, abs=1e-7)
+    assert bench.cross_group_cosine([(protos, torch.tensor([True, False, False]))]) is None
+
+
+def _target_case(encoder_ratio, approx_ratio, approx_cosine, train_ratio):
+    one = lambda v: bench.spread([v])  # noqa: E731
+    prefill = {"op": "prefill", "n_points": 1000, "floor": 1.5, "foreground_fraction": 0.5, "repeats": [],
+               "variants": ["unwrapped", "auto", "approx@64"],
+               "ratios": {"auto": {"encoder_cpu_s": one(encoder_ratio)}, "approx@64": {"encoder_cpu_s": one(approx_ratio)}},
+               "prototypes": {"approx@64": {"cosine_min": approx_cosine}}}
+    train = {"op": "train_frozen", "n_points": 1000, "floor": 1.5, "foreground_fraction": 0.5, "repeats": [],
+             "variants": ["unwrapped", "auto"], "ratios": {"auto": {"cpu_s": one(train_ratio)}}, "prototypes": {}}
+    return {"host": "tiny", "encoder": "sonata", "rows": [prefill, train]}
+
+
+@pytest.mark.parametrize(
+    "encoder_ratio,approx_ratio,approx_cosine,train_ratio,met",
+    [
+        (1.60, 1.20, 0.995, 1.10, {"encoder": True, "approx": True, "train": True}),
+        (1.70, 1.20, 0.95, 1.20, {"encoder": False, "approx": False, "train": False}),  # 1.70 > 1.1 x floor 1.5
+        (1.65, 1.30, 0.999, 1.15, {"encoder": True, "approx": False, "train": True}),  # at the limits: met
+    ],
+)
+def test_targets_are_met_exactly_when_the_measurement_is_within_its_limit(
+    encoder_ratio, approx_ratio, approx_cosine, train_ratio, met
+):
+    targets = {t["target"].split("_")[0]: t for t in bench.evaluate_targets(
+        [_target_case(encoder_ratio, approx_ratio, approx_cosine, train_ratio)], "cpu")}
+    assert set(targets) == {"encoder", "approx", "train"}
+    assert {k: t["met"] for k, t in targets.items()} == met
+    assert targets["encoder"]["limit"] == pytest.approx(1.65) and targets["encoder"]["value"] == encoder_ratio
+    assert targets["approx"]["cosine_min"] == approx_cosine
+
+
 def test_plans_and_bad_arguments():
     assert bench.parse_plan("prefill=10000,5e4; train_full=100") == {"prefill": [10_000, 50_000], "train_full": [100]}
     assert bench.parse_plan("") == {}
@@ -151,13 +207,20 @@ def test_smoke_run_structure_and_paired_ratios(tmp_path):
     assert prefill["prototypes"]["separate"]["max_abs_diff"] < 1e-4
     assert prefill["prototypes"]["separate"]["cosine_min"] > 0.9999
     assert len(prefill["prototypes"]["separate"]["cosine_per_group"]) == 2 * groups_present
-    assert -1.0 <= prefill["prototypes"]["approx@128"]["cosine_min"] <= 1.0
-    assert -1.0 <= prefill["exact_cross_group_cosine_max"] < 0.9999  # different groups differ
+    # 128 of the ~370 points per group: the approximate prototypes differ from the exact ones, measurably
+    approx = prefill["prototypes"]["approx@128"]
+    assert approx["cosine_min"] == min(approx["cosine_per_group"]) and len(approx["cosine_per_group"]) == 2 * groups_present
+    assert approx["cosine_min"] < 1.0 - 1e-6 and approx["max_abs_diff"] > 1e-4
+    assert prefill["exact_cross_group_cosine_max"] < 0.9999  # different groups differ
 
     targets = bench.evaluate_targets([case], "cpu")
     names = {t["target"] for t in targets}
     assert {"encoder_exact_within_10pct_of_floor", "approx_encoder_le_1.25_cos_ge_0.99", "train_frozen_le_1.15"} <= names
-    assert all(isinstance(t["met"], bool) for t in targets)
+    for t in targets:  # "met" is the measured median against the limit (and the cosine, for the approximation)
+        expected = t["value"] <= t["limit"]
+        if t["target"].startswith("approx_"):
+            expected = expected and t["cosine_min"] >= 0.99
+        assert t["met"] is expected, t
     enc = next(t for t in targets if t["target"] == "encoder_exact_within_10pct_of_floor")
     assert enc["value"] == prefill["ratios"]["auto"]["encoder_cpu_s"]["median"]
     assert enc["met"] == (enc["value"] <= 1.10 * prefill["floor"])
