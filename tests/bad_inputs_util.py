@@ -12,11 +12,12 @@ API rows (a Python call with a bad argument)::
 
 Command rows (``spatiallm-rgbb <argv>``)::
 
-    run_command(argv, subprocess=False, cwd=None, env=None, timeout=300) -> CommandResult(code, stdout, stderr)
-        in-process through ``spatiallm_rgbb.cli.main`` (fast; SystemExit from argparse becomes the code; an
+    run_command(argv, subprocess=False, cwd=None, env=None, timeout=300, main=None) -> CommandResult(code, stdout, stderr)
+        in-process through ``spatiallm_rgbb.cli.main`` (or ``main``, any ``main(argv) -> int`` such as
+        ``spatiallm_rgbb.synth.__main__.main``) (fast; SystemExit from argparse becomes the code; an
         exception escaping ``main`` is caught and its traceback put in ``stderr`` with code 1, so the row
         fails clearly), or ``subprocess=True``: ``python -m spatiallm_rgbb <argv>`` in a fresh interpreter.
-    assert_command_error(argv, *names, subprocess=False, code=2, cwd=None) -> CommandResult
+    assert_command_error(argv, *names, subprocess=False, code=2, cwd=None, main=None) -> CommandResult
         asserts exit code ``code`` (2), exactly one stderr line containing ``error:``, every name in that
         line, and no ``Traceback`` in stdout or stderr.
 
@@ -56,6 +57,7 @@ def run_command(
     cwd: Optional[str] = None,
     env: Optional[Mapping[str, str]] = None,
     timeout: float = 300,
+    main: Optional[Callable[[list], Any]] = None,
 ) -> CommandResult:
     """Run ``spatiallm-rgbb *argv`` in-process (default) or in a subprocess; see the module docstring."""
     argv = [str(a) for a in argv]
@@ -68,7 +70,8 @@ def run_command(
             capture_output=True, text=True, cwd=cwd, env=full_env, timeout=timeout,
         )
         return CommandResult(proc.returncode, proc.stdout, proc.stderr)
-    from spatiallm_rgbb.cli import main
+    if main is None:
+        from spatiallm_rgbb.cli import main
 
     out, err = io.StringIO(), io.StringIO()
     old_cwd = os.getcwd()
@@ -95,10 +98,11 @@ def assert_command_error(
     code: int = 2,
     cwd: Optional[str] = None,
     env: Optional[Mapping[str, str]] = None,
+    main: Optional[Callable[[list], Any]] = None,
 ) -> CommandResult:
     """Run the command and assert the bad-input contract (exit ``code``, one ``error:`` line naming
     every ``names`` entry, no traceback). Returns the :class:`CommandResult` for further checks."""
-    res = run_command(argv, subprocess=subprocess, cwd=cwd, env=env)
+    res = run_command(argv, subprocess=subprocess, cwd=cwd, env=env, main=main)
     shown = f"argv={list(argv)}\n--- stdout ---\n{res.stdout[-3000:]}\n--- stderr ---\n{res.stderr[-3000:]}"
     assert "Traceback" not in res.stderr and "Traceback" not in res.stdout, f"traceback printed\n{shown}"
     assert res.code == code, f"exit code {res.code}, expected {code}\n{shown}"

@@ -96,7 +96,7 @@ def _array(value: Any, where: str, name: str, shape: tuple) -> np.ndarray:
         raise TypeError(f"{where}: {name} is not an array ({exc})") from None
     if arr.dtype.kind not in "iuf":
         raise TypeError(f"{where}: {name} must be numeric, got dtype {arr.dtype}")
-    expected = tuple("N" if d is None else d for d in shape)
+    expected = "(" + ", ".join("N" if d is None else str(d) for d in shape) + ("," if len(shape) == 1 else "") + ")"
     if arr.ndim != len(shape) or any(d is not None and d != a for d, a in zip(shape, arr.shape)):
         raise ValueError(f"{where}: {name} has shape {arr.shape}, expected {expected}")
     return arr

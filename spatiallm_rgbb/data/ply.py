@@ -23,7 +23,9 @@
 
 from __future__ import annotations
 
+import math
 import os
+import re
 import warnings
 from dataclasses import dataclass, field
 from typing import Dict, Optional, Sequence, Union
@@ -118,6 +120,23 @@ _PLY_SIZES = {
 
 
 _PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+#: an ASCII PLY token open3d's reader (RPly) reads correctly: a plain decimal or ``nan`` (reported later
+#: as a non-finite point). Python's ``float`` also takes ``inf``, ``1e999`` and ``1_0``, on which RPly fails
+#: and open3d then returns uninitialized rows with only a printed warning.
+_PLAIN_NUMBER = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?[nN][aA][nN]")
+
+
+def _ascii_row_problem(tokens: Sequence[bytes]) -> Optional[str]:
+    """None when open3d reads every token right; ``"nonfinite"`` for inf-like tokens (``inf``, ``1e999``),
+    ``"numbers"`` for anything else that is not a plain number or ``nan``."""
+    for token in tokens:
+        if _PLAIN_NUMBER.fullmatch(token) and (token.lower().lstrip(b"+-") == b"nan" or math.isfinite(float(token))):
+            continue
+        try:
+            return "numbers" if math.isfinite(float(token)) else "nonfinite"
+        except ValueError:
+            return "numbers"
+    return None
 
 
 def _parse_ply_header(path: str, head: bytes) -> tuple[str, list, int]:
@@ -214,15 +233,17 @@ def check_ply(path: PathLike) -> int:
                 if not line:
                     raise ValueError(f"{path}: truncated PLY: {i} vertex lines for {n} declared")
                 tok = line.split()
-                try:
-                    if len(tok) < len(props):
-                        raise ValueError
-                    [float(t) for t in tok[: len(props)]]
-                except ValueError:
+                problem = _ascii_row_problem(tok[: len(props)]) if len(tok) >= len(props) else "numbers"
+                if problem == "nonfinite":
+                    raise ValueError(
+                        f"{path}: vertex {i} (body line {i + 1}) holds NaN/inf values (first at row {i}): "
+                        f"{line.decode('latin-1').strip()!r}"
+                    )
+                if problem:
                     raise ValueError(
                         f"{path}: vertex {i} (body line {i + 1}): expected {len(props)} numbers, got "
                         f"{line.decode('latin-1').strip()!r}"
-                    ) from None
+                    )
     return n
 
 
