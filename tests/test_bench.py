@@ -209,8 +209,9 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     assert set(gate) >= {"wall_gap", "extent_corr", "wall_f1_corrected", "constant_wall_f1_corrected", "passed"}
     assert gate["passed"] is False  # 3 pretraining steps cannot read anything
     for target in ("door", "window", "furniture"):
-        assert set(data["probe"][target]) == {"raw", "rgbb", "random_code", "rgbb_shift"}
-        assert data["probe"][target]["raw"]["seeds"] == [0]
+        assert set(data["probe"][target]) == {"raw", "rgbb", "random_code", "rgbb_shift", "frozen_raw", "frozen_rgbb",
+                                              "frozen_random_code"}
+        assert data["probe"][target]["raw"]["seeds"] == [0] and data["probe"][target]["frozen_rgbb"]["seeds"] == [0]
     assert "corr_wall_f1@0.25" in rows["raw"]["metrics"] and "nll_door" in rows["raw"]["metrics"]
     assert rows["raw"]["seeds"] == [0, 1] and rows["naive_fusion"]["seeds"] == [0]
     assert rows["full@perturb"]["seeds"] == [0]  # controls on the first control_seeds (1) seeds only

@@ -52,6 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch threads per process (default 1)")
     p.add_argument("--lr", type=float, default=None, help="learning rate (every variant)")
     p.add_argument("--no-controls", action="store_true", help="skip the inference-only controls")
+    p.add_argument("--intensities", type=float, nargs="+", default=None,
+                   help="code intensities of the inference-only intensity sweep (default 0.75 0.5 0.25)")
     p.add_argument("--target", choices=("all", "arch", "walls"), default=None,
                    help="answer target: all (walls, doors, windows, boxes), arch (no boxes) or walls (walls only)")
     p.add_argument("--scene_preset", choices=("tiny", "default", "reading"), default=None,
@@ -65,6 +67,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also run the mechanism probe (per-token door / window / furniture read-out, no LLM)")
     p.add_argument("--probe_steps", type=int, default=None, help="training steps of each probe read-out")
     p.add_argument("--probe_seeds", type=int, nargs="+", default=None, help="seeds of the probe")
+    p.add_argument("--gate_only", action="store_true",
+                   help="pretrain the raw host and run the reading gate (and the probe with --probe), no variants")
     p.add_argument("--require_gate", action="store_true",
                    help="skip the LLM ablation when the pretrained raw host fails the reading gate")
     p.add_argument("--report-only", action="store_true", help="rebuild the report from finished tasks, train nothing")
@@ -98,6 +102,8 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         changes["run_controls"] = False
     if args.seeds is not None:
         changes["seeds"] = tuple(args.seeds)
+    if getattr(args, "intensities", None) is not None:
+        changes["intensities"] = tuple(args.intensities)
     if getattr(args, "probe_seeds", None) is not None:
         changes["probe_seeds"] = tuple(args.probe_seeds)
     if getattr(args, "scene_overrides", None) is not None:
@@ -107,6 +113,8 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
             changes[flag] = True
     if args.variants is not None:
         changes["variants"] = tuple(args.variants)
+    if getattr(args, "gate_only", False):
+        changes["variants"] = ()
     if args.quick:
         return BenchConfig.quick(out_dir=args.out or "rgbb_bench_quick", **changes)
     return BenchConfig.real(out_dir=args.out or "rgbb_bench", **changes)

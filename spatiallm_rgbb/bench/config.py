@@ -202,6 +202,13 @@ class BenchConfig:
         d = {k: v for k, v in self.to_dict().items() if k in self.PROBE_FIELDS}
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
+    def reference_fingerprint(self) -> str:
+        """A hash of what changes the prior floors and the reading gate: the pretrained host, the test scenes and
+        the seeds (one random floor per seed); not the fine-tuning."""
+        d = {"pretrain": self.pretrain_fingerprint(), "max_test_scenes": self.max_test_scenes, "seeds": self.seeds,
+             "gate": [self.gate_wall_gap, self.gate_extent_corr], "max_new_tokens": self.max_new_tokens}
+        return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
     def fingerprint(self) -> str:
         """A hash of everything that changes a task's result (not out_dir, variants, jobs, threads)."""
         d = self.to_dict()

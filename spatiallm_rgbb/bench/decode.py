@@ -11,7 +11,7 @@ from typing import Any, Dict, Sequence
 import numpy as np
 import torch
 
-from ..layout import Layout
+from ..layout.decode import decode_layout
 from .config import BenchConfig
 from .io import write_text
 from .prepare import HOST_COLUMNS, scene_offset
@@ -31,13 +31,10 @@ def default_max_new_tokens(datasets: Sequence, cfg: BenchConfig) -> int:
 
 
 def decode_to_layout(text: str, offset: np.ndarray, num_bins: int, source: str):
-    """Generated text (bins, shifted frame) -> metric layout in the input frame, and (parsed, total) line counts."""
-    layout = Layout.from_text(text, source=source, warn=False)
-    total = sum(1 for line in text.splitlines() if line.strip())
-    parsed = len(layout.entities())
-    layout.undiscretize(num_bins)
-    layout.translate(np.asarray(offset, dtype=float))
-    return layout, parsed, total
+    """Generated text (bins, shifted frame) -> metric layout in the input frame, and (parsed, total) line counts
+    (the decoding :mod:`spatiallm_rgbb.layout.decode` shares with ``infer``)."""
+    decoded = decode_layout(text, num_bins, np.asarray(offset, dtype=float), source=source)
+    return decoded.layout, decoded.parsed_lines, decoded.total_lines
 
 
 def _generate_one(model, ids, clouds, tokenizer, max_new_tokens: int):

@@ -100,15 +100,16 @@ def random_floor(cfg: BenchConfig, root: Path, train_recs: list, test_recs: list
 
 def prior_floors(cfg: BenchConfig, root: Path, train_recs: list, test_recs: list, meta_csv: Path,
                  log: Log = print) -> List[Dict[str, Any]]:
-    """Both floors (the random one once per benchmark seed), cached in ``reference/floors.json`` per config."""
+    """Both floors (the random one once per benchmark seed), cached in ``reference/floors.json`` (reused while
+    :meth:`~spatiallm_rgbb.bench.config.BenchConfig.reference_fingerprint` matches)."""
     path = Path(cfg.out_dir) / "reference" / "floors.json"
     if path.is_file():
         data = json.loads(path.read_text())
-        if data.get("fingerprint") == cfg.fingerprint():
+        if data.get("fingerprint") == cfg.reference_fingerprint():
             return data["floors"]
     floors = [constant_floor(cfg, root, train_recs, test_recs, meta_csv, log=log)]
     floors += [random_floor(cfg, root, train_recs, test_recs, meta_csv, s) for s in cfg.seeds]
-    write_json(path, {"fingerprint": cfg.fingerprint(), "floors": floors})
+    write_json(path, {"fingerprint": cfg.reference_fingerprint(), "floors": floors})
     return floors
 
 

@@ -15,6 +15,7 @@ skips the LLM ablation when ``cfg.require_gate`` is set (the probe still runs; i
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence
 
@@ -56,7 +57,11 @@ def decoded_extents(pred_dir: Path, records: Sequence) -> list:
 
 def run_gate(cfg: BenchConfig, pretrained: Mapping[str, Any], floors: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
     """Decode the test split with the pretrained raw Sonata-like host and apply the gate (module docstring);
-    writes ``reference/gate/`` (pred, raw, eval.json) and ``reference/gate.json``."""
+    writes ``reference/gate/`` (pred, raw, eval.json) and ``reference/gate.json`` (reused while the config's
+    ``reference_fingerprint`` matches)."""
+    done = load_gate(cfg)
+    if done is not None:
+        return done
     torch.set_num_threads(int(cfg.threads))
     raw = get_variants(["raw"])[0]
     tokenizer = load_tokenizer(Path(cfg.out_dir))
@@ -82,6 +87,16 @@ def run_gate(cfg: BenchConfig, pretrained: Mapping[str, Any], floors: Sequence[M
     gate = gate_verdict(gap, ext["extent_corr"], summary.get("corr_wall_f1@0.25"), const_f1, cfg)
     gate.update({"extent_mae_m": ext["extent_mae_m"], "wall_f1": summary.get("wall_f1@0.25"),
                  "constant_wall_f1": None if const is None else const["conditions"]["base"]["metrics"].get("wall_f1@0.25"),
-                 "summary": summary, "generation": gen, "pretrain_steps": cfg.pretrain_steps})
+                 "summary": summary, "generation": gen, "pretrain_steps": cfg.pretrain_steps,
+                 "fingerprint": cfg.reference_fingerprint()})
     write_json(Path(cfg.out_dir) / "reference" / "gate.json", gate)
     return gate
+
+
+def load_gate(cfg: BenchConfig) -> Optional[Dict[str, Any]]:
+    """The finished gate of this config (``reference/gate.json`` with a matching reference fingerprint), or None."""
+    path = Path(cfg.out_dir) / "reference" / "gate.json"
+    if not path.is_file():
+        return None
+    data = json.loads(path.read_text())
+    return data if data.get("fingerprint") == cfg.reference_fingerprint() else None

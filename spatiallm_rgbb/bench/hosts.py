@@ -82,8 +82,9 @@ def pretrain_dir(cfg: BenchConfig, backbone: str) -> Path:
 
 
 def needed_backbones(cfg: BenchConfig) -> List[str]:
-    """The encoders the planned variants use (each gets one pretrained host)."""
-    return sorted({v.backbone for v in get_variants(cfg.variants)})
+    """The encoders the planned variants use (each gets one pretrained host); always the Sonata-like one, whose
+    pretrained host the reading gate checks."""
+    return sorted({v.backbone for v in get_variants(cfg.variants)} | {"sonata"})
 
 
 def load_pretrain_result(cfg: BenchConfig, backbone: str) -> Optional[Dict[str, Any]]:

@@ -133,31 +133,39 @@ def gate_section(bench: Mapping[str, Any]) -> List[str]:
 
 
 def probe_section(bench: Mapping[str, Any]) -> List[str]:
-    """The mechanism probe's table (see :mod:`.probe`)."""
+    """The mechanism probe's tables, frozen and joint (see :mod:`.probe`)."""
     probe = bench.get("probe")
     if not probe:
         return []
     if "targets" not in probe:
         return ["## Mechanism probe", "", f"The probe failed: {probe.get('error')}", ""]
     c = probe.get("config", {})
-    variants = ("raw", "rgbb", "random_code", "rgbb_shift")
     lines = ["## Mechanism probe: does the code survive the encoder's pooling? (no LLM)", "",
-             f"Per point-token read-out (encoder + linear head trained together, {c.get('probe_steps')} steps, lr "
-             f"{c.get('probe_learning_rate')}, {probe.get('num_train_scenes')} training / {probe.get('num_test_scenes')} "
-             f"held-out scenes, seeds {list(c.get('probe_seeds', []))}; {probe.get('tokens_per_scene_mean', 0):.0f} "
-             "tokens per scene). Target: does a token hold points of a door / window / furniture; positive rates "
-             + ", ".join(f"{k} {v:.3f}" for k, v in (probe.get("positive_rate") or {}).items())
-             + ". `thin`: door / window tokens of openings of width <= Q1; `clutter`: furniture tokens of scenes with "
-             "furniture count >= Q3. `rgbb_shift` reads the tokens after the shift hook. Cells: mean ± seed std.", "",
-             "| target | " + " | ".join(f"{v} AUC | {v} AP" for v in variants) + " |",
-             "|---|" + "---|---|" * len(variants)]
-    for t, per in probe["targets"].items():
-        cells = []
-        for v in variants:
-            e = per.get(v) or {}
-            cells += [_ms(e.get("auc_mean"), e.get("auc_std")), _ms(e.get("ap_mean"), e.get("ap_std"))]
-        lines.append(f"| {t} | " + " | ".join(cells) + " |")
-    return lines + [""]
+             f"Per point-token read-out on {probe.get('num_train_scenes')} training / {probe.get('num_test_scenes')} "
+             f"held-out scenes, seeds {list(c.get('probe_seeds', []))}, {probe.get('tokens_per_scene_mean') or 0:.0f} "
+             "tokens per scene. Target: does a token hold points of a door / window / furniture (token positive "
+             "rates " + ", ".join(f"{k} {v:.3f}" for k, v in (probe.get("positive_rate") or {}).items()) + "). "
+             "`thin`: door / window tokens of openings of width <= Q1 against every negative token; `clutter`: "
+             "furniture tokens of scenes with furniture count >= Q3. Cells: AUC / AP, mean ± seed std.", ""]
+    tables = (("Frozen encoder (random init; code columns initialised like the other stem columns), linear head "
+               f"only ({probe.get('frozen_head_steps')} full-batch steps)",
+               [f"frozen_{v}" for v in ("raw", "rgbb", "random_code")]),
+              (f"Encoder + linear head trained together ({c.get('probe_steps')} steps, lr {c.get('probe_learning_rate')}, "
+               "one scene per step); `rgbb_shift` reads the tokens after the shift hook",
+               ["raw", "rgbb", "random_code", "rgbb_shift"]))
+    for title, variants in tables:
+        if not any(v in per for per in probe["targets"].values() for v in variants):
+            continue
+        lines += [f"{title}:", "", "| target | " + " | ".join(f"{v} AUC | {v} AP" for v in variants) + " |",
+                  "|---|" + "---|---|" * len(variants)]
+        for t, per in probe["targets"].items():
+            cells = []
+            for v in variants:
+                e = per.get(v) or {}
+                cells += [_ms(e.get("auc_mean"), e.get("auc_std")), _ms(e.get("ap_mean"), e.get("ap_std"))]
+            lines.append(f"| {t} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def _ms(mean: Optional[float], std: Optional[float]) -> str:

@@ -12,6 +12,14 @@ AUC and average precision (AP). Variants:
 * ``rgbb_shift``: wrapped with the package defaults; the tokens read are those after the shift hook (the
   projector's input), so the routed shift's contribution is included.
 
+Two modes. ``joint`` (above; ``cfg.probe_steps`` > 0) asks whether a trained encoder can carry the code through its
+pooling. ``frozen`` (always, cheap) is a linear probe proper: the seeded encoder is frozen at its random
+initialisation, the wrapped variants' code columns are initialised like the stem's other input columns (uniform,
+bound 1/sqrt(stem inputs); a fresh wrap starts them at zero), and only the linear head is trained (full batch,
+``FROZEN_HEAD_STEPS`` AdamW steps on the cached tokens): does a random encoder's pooling keep the code linearly
+readable? Frozen rows are named ``frozen_<variant>`` (no ``rgbb_shift``: the shift starts at exactly zero).
+Every (mode, variant, seed) is cached in ``probe/runs/`` and reused while the probe fingerprint matches.
+
 Slices: ``thin`` (door / window tokens of openings whose width is at most the first quartile of that class's test
 widths, against every negative token) and ``clutter`` (furniture tokens of scenes whose furniture count is at
 least the third quartile). The encoder is trained here only to find out whether the information can pass the
@@ -40,6 +48,8 @@ from .prepare import HOST_COLUMNS, data_dir_of, load_tokenizer, random_code_cont
 
 PROBE_VARIANTS = ("raw", "rgbb", "random_code", "rgbb_shift")
 PROBE_TARGETS = ("door", "window", "furniture")
+FROZEN_VARIANTS = ("raw", "rgbb", "random_code")
+FROZEN_HEAD_STEPS = 300
 _FURNITURE, _OPENING = GROUP_NAMES.index("furniture"), GROUP_NAMES.index("opening")
 Log = Callable[[str], None]
 
@@ -307,7 +317,7 @@ def summarize_probe(runs: Mapping[Tuple[str, int], Mapping[str, Any]]) -> Dict[s
     targets = sorted({t for r in runs.values() for t in r["scores"]}, key=lambda t: (t not in PROBE_TARGETS, t))
     for t in targets:
         out[t] = {}
-        for v in PROBE_VARIANTS:
+        for v in PROBE_VARIANTS + tuple(f"frozen_{x}" for x in FROZEN_VARIANTS):
             mine = [(s, r["scores"].get(t, {})) for (vv, s), r in sorted(runs.items()) if vv == v]
             if not mine:
                 continue
@@ -319,30 +329,100 @@ def summarize_probe(runs: Mapping[Tuple[str, int], Mapping[str, Any]]) -> Dict[s
     return out
 
 
+def _init_code_columns(model) -> None:
+    """Code columns initialised like the stem's other input columns (frozen mode; a fresh wrap has zeros)."""
+    stem = get_plugin(model).code_stem
+    fan_in = stem.in_features + model.point_backbone.embedding.stem.linear.in_features
+    bound = 1.0 / float(np.sqrt(fan_in))
+    with torch.no_grad():
+        stem.weight.uniform_(-bound, bound)
+
+
+def frozen_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokenizer, cfg: BenchConfig) -> Dict[str, Any]:
+    """The frozen-encoder linear probe of one (variant, seed) (module docstring); same return as :func:`train_probe`."""
+    torch.set_num_threads(int(cfg.threads))
+    model = _probe_model(variant, tokenizer, cfg, seed)
+    if is_wrapped(model):
+        torch.manual_seed(seed + 400_009)
+        _init_code_columns(model)
+    model.eval()
+    capture = TokenCapture(model)
+    ids = tokenizer("<|point_start|><|point_pad|><|point_end|>", add_special_tokens=False,
+                    return_tensors="pt")["input_ids"]
+    t0 = time.perf_counter()
+
+    def collect(scenes):
+        out = []
+        with torch.no_grad():
+            for scene in scenes:
+                tokens, tok_of_row = _tokens(model, capture, ids, scene, variant)
+                out.append((tokens.float().clone(), token_labels(tok_of_row, tokens.shape[0], scene["voxel"])))
+        return out
+
+    tr, te = collect(train), collect(test)
+    capture.remove()
+    x = torch.cat([t for t, _ in tr])
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    y = torch.as_tensor(np.concatenate([np.stack([lab[t] for t in PROBE_TARGETS], 1) for _, lab in tr]), dtype=torch.float32)
+    pos = y.mean(0).clamp_min(1e-4)
+    torch.manual_seed(seed + 300_007)
+    head = torch.nn.Linear(x.shape[1], len(PROBE_TARGETS))
+    opt = torch.optim.AdamW(head.parameters(), lr=1e-2, weight_decay=1e-3)
+    xn = (x - mean) / std
+    for _ in range(FROZEN_HEAD_STEPS):
+        loss = F.binary_cross_entropy_with_logits(head(xn), y, pos_weight=((1 - pos) / pos).clamp(1.0, 100.0))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        per_scene = [(torch.sigmoid(head((t - mean) / std)).numpy(), lab) for t, lab in te]
+    return {"per_scene": per_scene, "train_s": time.perf_counter() - t0, "final_loss": float(loss.detach())}
+
+
+def _cached_run(out: Path, cfg: BenchConfig, name: str, compute: Callable[[], Dict[str, Any]]) -> Dict[str, Any]:
+    path = out / "runs" / f"{name.replace('/', '_')}.json"
+    if path.is_file():
+        data = json.loads(path.read_text())
+        if data.get("probe_fingerprint") == cfg.probe_fingerprint():
+            return data
+    data = {"probe_fingerprint": cfg.probe_fingerprint(), **compute()}
+    write_json(path, data)
+    return data
+
+
 def run_probe(cfg: BenchConfig, log: Log = print) -> Dict[str, Any]:
-    """The probe over :data:`PROBE_VARIANTS` x ``cfg.probe_seeds`` (finished pairs reused from ``probe/runs.json``
-    when the config matches); writes ``probe/probe.json``. Returns its content."""
+    """The probe (module docstring): ``frozen`` over :data:`FROZEN_VARIANTS` and, with ``cfg.probe_steps`` > 0,
+    ``joint`` over :data:`PROBE_VARIANTS`, x ``cfg.probe_seeds``; finished runs are reused from ``probe/runs/``.
+    Writes ``probe/probe.json`` and returns its content."""
     out = Path(cfg.out_dir) / "probe"
     root = data_dir_of(cfg)
     tokenizer = load_tokenizer(Path(cfg.out_dir))
     t0 = time.perf_counter()
     train = probe_scenes(split_records(root, "train", cfg.probe_train_scenes), cfg, "train")
     test = probe_scenes(split_records(root, "test", cfg.probe_test_scenes), cfg, "test")
+    plan = [("frozen", v, s) for s in cfg.probe_seeds for v in FROZEN_VARIANTS]
+    if cfg.probe_steps > 0:
+        plan += [("joint", v, s) for s in cfg.probe_seeds for v in PROBE_VARIANTS]
     runs: Dict[Tuple[str, int], Dict[str, Any]] = {}
-    for seed in cfg.probe_seeds:
-        for variant in PROBE_VARIANTS:
-            res = train_probe(variant, seed, train, test, tokenizer, cfg)
-            runs[(variant, seed)] = {"scores": score_probe(res["per_scene"], test), "train_s": res["train_s"],
-                                     "final_loss": res["final_loss"]}
-            s = runs[(variant, seed)]["scores"]
-            log(f"[probe {variant} seed {seed}] door AUC {s['door']['auc']} AP {s['door']['ap']} "
-                f"({res['train_s']:.0f} s)")
-    tokens = [len(lab["door"]) for _, lab in res["per_scene"]] if runs else []
-    positives = {t: float(np.mean(np.concatenate([lab[t] for _, lab in res["per_scene"]]))) for t in PROBE_TARGETS}
+    for mode, variant, seed in plan:
+        fn = frozen_probe if mode == "frozen" else train_probe
+
+        def compute(fn=fn, variant=variant, seed=seed):
+            res = fn(variant, seed, train, test, tokenizer, cfg)
+            labs = [lab for _, lab in res["per_scene"]]
+            return {"scores": score_probe(res["per_scene"], test), "train_s": res["train_s"],
+                    "final_loss": res["final_loss"], "tokens_per_scene": float(np.mean([len(b["door"]) for b in labs])),
+                    "token_positive_rate": {t: float(np.mean(np.concatenate([b[t] for b in labs]))) for t in PROBE_TARGETS}}
+
+        key = variant if mode == "joint" else f"frozen_{variant}"
+        runs[(key, seed)] = r = _cached_run(out, cfg, f"{key}_seed{seed}", compute)
+        log(f"[probe {key} seed {seed}] door AUC {r['scores']['door']['auc']} AP {r['scores']['door']['ap']}")
+    first = next(iter(runs.values()))
     result = {"probe_fingerprint": cfg.probe_fingerprint(), "targets": summarize_probe(runs), "config": {k: getattr(cfg, k) for k in (
         "probe_steps", "probe_seeds", "probe_learning_rate", "probe_train_scenes", "probe_test_scenes")},
-              "num_train_scenes": len(train), "num_test_scenes": len(test), "tokens_per_scene_mean": float(np.mean(tokens)),
-              "positive_rate": positives, "wall_time_s": time.perf_counter() - t0,
+              "frozen_head_steps": FROZEN_HEAD_STEPS, "num_train_scenes": len(train), "num_test_scenes": len(test),
+              "tokens_per_scene_mean": first.get("tokens_per_scene"), "positive_rate": first.get("token_positive_rate"),
+              "wall_time_s": time.perf_counter() - t0,
               "runs": {f"{v}/seed{s}": r for (v, s), r in runs.items()}}
     write_json(out / "probe.json", result)
     return result

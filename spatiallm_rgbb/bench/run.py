@@ -18,7 +18,7 @@ import transformers
 
 from .config import BenchConfig
 from .floors import prior_floors, quantization_ceiling
-from .gate import run_gate
+from .gate import load_gate, run_gate
 from .hosts import load_pretrain_result, needed_backbones, pretrain_dir
 from .io import write_json, write_text
 from .prepare import data_dir_of, prepare_data, prepare_tokenizer, split_records, write_split_metadata
@@ -131,7 +131,7 @@ def _run_bench(cfg: BenchConfig, log: Log, report: bool, command: Optional[str],
         f"target {cfg.target}")
     floors = prior_floors(cfg, root, train_recs, test_recs, meta_csv, log)
     pretrained = _pretrain_all(cfg, log)
-    gate = run_gate(cfg, pretrained, floors) if "sonata" in needed_backbones(cfg) else None
+    gate = run_gate(cfg, pretrained, floors)
     if gate is not None:
         log(f"[gate] {'PASSED' if gate['passed'] else 'FAILED'}: wall gap {gate['wall_gap']}, extent corr "
             f"{gate['extent_corr']}, corrected wall F1 {gate['wall_f1_corrected']} vs constant "
@@ -164,8 +164,7 @@ def rebuild_report(cfg: BenchConfig, command: Optional[str] = None) -> Dict[str,
     """
     out = Path(cfg.out_dir)
     tasks = [r for r in (load_finished(cfg, t) for t in plan_tasks(cfg)) if r is not None]
-    gate_path = out / "reference" / "gate.json"
-    gate = json.loads(gate_path.read_text()) if gate_path.is_file() else None
+    gate = load_gate(cfg)
     probe = load_probe(cfg)
     if not tasks and gate is None and probe is None:
         raise FileNotFoundError(f"no finished task, gate or probe under {out} matches this configuration "

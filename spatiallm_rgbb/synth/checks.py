@@ -41,6 +41,8 @@ def label_violations(points: np.ndarray, groups: np.ndarray, instances: np.ndarr
 
     Args:
         points: (N, 3) metres; groups, instances: (N,) ints.
+    
+    Long on purpose (over 80 lines): one check per label kind, each a few lines, read top to bottom.
     """
     pts = np.asarray(points, dtype=np.float64)
     g = np.asarray(groups).astype(np.int64)

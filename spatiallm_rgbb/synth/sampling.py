@@ -104,6 +104,9 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
 
     Instance ids: wall i -> i; opening j (doors then windows, as ``plan.openings``) -> n_walls + j;
     box k -> n_walls + n_openings + k. Points of floors/ceilings get -1.
+
+    Long on purpose (over 80 lines): one pass over the surfaces in a fixed order of random draws; splitting it
+    must keep that order exactly, or every seeded scene (and every dataset written so far) changes.
     """
     walls, openings = plan.walls, plan.openings
     nw, no = len(walls), len(openings)
