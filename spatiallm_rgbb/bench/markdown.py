@@ -74,7 +74,9 @@ def _header(bench: Mapping[str, Any], command: Optional[str]) -> List[str]:
         f"Data: `spatiallm_rgbb.synth` `{cfg['scene_preset']}` scenes (dataset seed {cfg['data_seed']}), "
         f"{bench['num_train_scenes']} train / {bench['num_test_scenes']} test scenes; oracle RGBB from the per-point "
         f"labels. Host: reference tiny host (Qwen2 decoder + Sonata-like encoder), LLM overrides "
-        f"`{cfg['llm_overrides']}`, num_bins {cfg['num_bins']} (grid and layout bins {32 / cfg['num_bins']:.3f} m). "
+        f"`{cfg['llm_overrides']}`, point encoder overrides `{cfg.get('point_overrides') or {}}`, scene overrides "
+        f"`{cfg.get('scene_overrides') or {}}`, answer target `{cfg.get('target', 'all')}`, num_bins {cfg['num_bins']} "
+        f"(grid and layout bins {32 / cfg['num_bins']:.3f} m). "
         + (f"Pretraining (stand-in for a released checkpoint): the raw-input host of each encoder trained "
            f"{cfg['pretrain_steps']} steps (lr {cfg['pretrain_learning_rate']:g}, seed {cfg['pretrain_seed']}) once; every "
            "variant of that encoder starts from it and then trains as below. "
@@ -86,12 +88,6 @@ def _header(bench: Mapping[str, Any], command: Optional[str]) -> List[str]:
         f"wrapped variant, only the listed term switched off in the ablations. Cells: mean ± sample std over seeds.",
         "",
     ]
-    ref = bench.get("reference", {}).get("gt_quantized")
-    if ref:
-        lines += [f"Ceiling: the ground truth after the shift + discretization round trip scores layout F1@.25 "
-                  f"{_f(ref['layout_f1@0.25'])} / @.5 {_f(ref['layout_f1@0.5'])}, box F1@.25 {_f(ref['box_f1@0.25'])} / "
-                  f"@.5 {_f(ref['box_f1@0.5'])} at num_bins {cfg['num_bins']}.", ""]
-
     ref = bench.get("reference", {}).get("gt_quantized")
     if ref:
         lines += [f"Ceiling: the ground truth after the shift + discretization round trip scores layout F1@.25 "
