@@ -16,15 +16,22 @@ voxel rule). Python: :func:`colorize`.
 from __future__ import annotations
 
 import argparse
+import io
+import os
 import sys
+import tempfile
 import warnings
 from dataclasses import dataclass, field
-from typing import List, Mapping, Optional, Sequence, Union
+from pathlib import Path
+from typing import Callable, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
+from ..atomic_io import atomic_write_bytes
 from ..codes import GROUP_NAMES
-from .groups import GroupLike, labels_to_groups, load_label_map, parse_precedence
+from ..layout import Layout
+from .groups import GroupLike, default_label_map, labels_to_groups, load_label_map, normalize_class_name, parse_precedence
+from .oracle import DEFAULT_BOX_MARGIN, DEFAULT_FLOOR_BAND, oracle_labels
 from .preprocess import DEFAULT_NUM_BINS, grid_size_for, nonfinite_rows, preprocess_point_cloud
 from .voxel import VOXEL_RULES
 
@@ -69,6 +76,85 @@ class ColorizeReport:
         return "\n".join(lines)
 
 
+def _same_file(a: Union[str, os.PathLike], b: Union[str, os.PathLike]) -> bool:
+    """True when two paths name the same file (also through a symlink or a relative path)."""
+    pa, pb = Path(a), Path(b)
+    try:
+        if pa.exists() and pb.exists():
+            return os.path.samefile(pa, pb)
+    except OSError:
+        pass
+    return os.path.realpath(pa) == os.path.realpath(pb)
+
+
+def check_outputs(inputs: Mapping[str, Optional[str]], outputs: Mapping[str, Optional[str]]) -> None:
+    """Refuse an output that is one of the inputs or another output, or whose folder does not exist.
+
+    Args:
+        inputs / outputs: {flag name -> path or None}; checked before any work is done.
+    """
+    outs = [(k, v) for k, v in outputs.items() if v is not None]
+    for name, path in outs:
+        for in_name, in_path in inputs.items():
+            if in_path is not None and _same_file(path, in_path):
+                raise ValueError(
+                    f"{name} {path!r} is the same file as {in_name} {in_path!r}: refusing to overwrite an input; "
+                    "give another output path"
+                )
+        parent = Path(path).parent
+        if not parent.is_dir():
+            raise FileNotFoundError(f"{name} {path!r}: its folder {str(parent)!r} does not exist")
+        if Path(path).is_dir():
+            raise IsADirectoryError(f"{name} {path!r} is a folder; expected a file path")
+    for i, (name, path) in enumerate(outs):
+        for other_name, other in outs[i + 1:]:
+            if _same_file(path, other):
+                raise ValueError(f"{name} and {other_name} are the same file {path!r}; give two different paths")
+
+
+def write_atomically(path: Union[str, os.PathLike], writer: Callable[[str], object]) -> str:
+    """Run ``writer(tmp_path)`` into a temporary file, then swap it in over ``path`` atomically.
+
+    For writers that only take a file name (open3d, matplotlib): the file is written in a private
+    temporary folder, read back and written with :func:`~spatiallm_rgbb.atomic_io.atomic_write_bytes`,
+    so a kill at any moment leaves the old file or the new one, never half of one.
+    """
+    suffix = Path(path).suffix
+    with tempfile.TemporaryDirectory(prefix="rgbb-colorize-") as tmp:
+        t = os.path.join(tmp, "out" + suffix)
+        writer(t)
+        with open(t, "rb") as f:
+            data = f.read()
+    atomic_write_bytes(path, data)
+    return str(path)
+
+
+def layout_notes(layout: Layout, where: str) -> List[str]:
+    """Notices about a layout the oracle can use but that likely is not what the user meant."""
+    notes: List[str] = []
+    if not layout.entities():
+        notes.append(f"{where}: the layout has no walls, doors, windows or boxes: every point is other (black)")
+    known = default_label_map()
+    unknown = sorted({b.class_name for b in layout.bboxes if normalize_class_name(b.class_name) not in known})
+    if unknown:
+        notes.append(f"{where}: box classes that are no known SpatialLM / ARKitScenes category: {unknown}; "
+                     "coloured as furniture (check the spelling, or pass per-point labels with --label_map)")
+    return notes
+
+
+def _oracle_groups(pts: np.ndarray, layout_path: str, prec, box_margin: float, floor_band: float):
+    with open(layout_path, "r", encoding="utf-8") as f:
+        text = f.read()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # collected as notes below
+        lay = Layout.from_text(text, source=layout_path)
+        res = oracle_labels(pts, lay, precedence=prec, box_margin=box_margin, floor_band=floor_band,
+                            where=layout_path)
+    notes = [f"{layout_path}:{w.line_number}: {w.reason}" for w in lay.warnings]
+    notes += layout_notes(lay, layout_path)
+    return res.groups, notes + res.warnings, lay
+
+
 def colorize(
     pcd: str,
     out: str,
@@ -83,8 +169,12 @@ def colorize(
     cleanup: bool = False,
     drop_nonfinite: bool = False,
     groups_out: Optional[str] = None,
+    box_margin: float = DEFAULT_BOX_MARGIN,
+    floor_band: float = DEFAULT_FLOOR_BAND,
 ) -> ColorizeReport:
     """Colour ``pcd`` by its RGBB code and write ``out`` (and ``png``); see the module docstring.
+
+    Every output is written atomically and may not be one of the inputs (checked before any work).
 
     Args:
         pcd: input point cloud (PLY; colours 0..255).
@@ -101,6 +191,8 @@ def colorize(
         cleanup: apply SpatialLM's cleanup (voxel downsample at the grid size + outlier removal) first.
         drop_nonfinite: drop and count rows with non-finite coordinates instead of failing.
         groups_out: optional ``.npy`` of the written points' group ids.
+        box_margin: oracle: metres added to each box's half-extents (see :mod:`.oracle`).
+        floor_band: oracle: points this close (m) to the floor level are other (0: off).
     """
     from .ply import cleanup as do_cleanup
     from .ply import read_point_cloud, write_point_cloud
@@ -110,6 +202,9 @@ def colorize(
         raise ValueError("give exactly one semantic source: --layout, --labels or --label_property")
     if layout is not None and label_map is not None:
         raise ValueError("--label_map applies to --labels / --label_property, not to --layout")
+    inputs = {"--pcd": pcd, "--layout": layout, "--labels": labels,
+              "--label_map": label_map if isinstance(label_map, str) and label_map != "groups" else None}
+    check_outputs(inputs, {"--out": out, "--png": png, "--groups_out": groups_out})
     prec = parse_precedence(precedence)
     cloud = read_point_cloud(pcd, label_property=label_property, labels_path=labels)
     pts, colors, labs = cloud.points, cloud.colors_or_black, cloud.labels
@@ -128,16 +223,9 @@ def colorize(
             raise ValueError(f"{pcd}: all {n} points have non-finite coordinates")
 
     notes: List[str] = []
+    lay: Optional[Layout] = None
     if layout is not None:
-        from .oracle import oracle_from_text
-
-        with open(layout, "r", encoding="utf-8") as f:
-            text = f.read()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            res = oracle_from_text(pts, text, source=layout, precedence=prec)
-        groups = res.groups
-        notes.extend(res.warnings)
+        groups, notes, lay = _oracle_groups(pts, layout, prec, box_margin, floor_band)
     else:
         lm = load_label_map(label_map) if isinstance(label_map, str) and label_map != "groups" else label_map
         groups = labels_to_groups(labs, lm, num_points=pts.shape[0], where=labels or f"{pcd}:{label_property}")
@@ -146,15 +234,18 @@ def colorize(
         cr = do_cleanup(pts, grid_size_for(num_bins), colors=colors, groups=groups, precedence=prec, where=pcd)
         pts, colors, groups = cr.points, cr.colors, cr.groups
 
-    write_point_cloud(out, pts, groups=groups)
-    if groups_out:
-        np.save(groups_out, groups.astype(np.int64))
     pre = preprocess_point_cloud(pts, colors, groups=groups, num_bins=num_bins, rule=voxel_rule,
                                  precedence=prec, where=pcd)
+    write_atomically(out, lambda t: write_point_cloud(t, pts, groups=groups))
+    if groups_out:
+        buf = io.BytesIO()
+        np.save(buf, groups.astype(np.int64))
+        atomic_write_bytes(groups_out, buf.getvalue())
     if png:
         from .preview import render_preprocessed
 
-        render_preprocessed(png, pre, title=f"{pcd}: RGBB input at num_bins={num_bins}")
+        write_atomically(png, lambda t: render_preprocessed(
+            t, pre, title=f"{Path(pcd).name}: RGBB input at num_bins={num_bins} (input frame)", layout=lay))
     return ColorizeReport(
         num_points=n,
         num_written=int(pts.shape[0]),
@@ -180,11 +271,15 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--png", help="preview PNG of the model's input (top + oblique view)")
     p.add_argument("--num_bins", type=int, default=DEFAULT_NUM_BINS, help="host num_bins (grid 32 m / num_bins)")
     p.add_argument("--precedence", default="opening,furniture,wall",
-                   help="overlap / tie precedence, highest first (default opening,furniture,wall)")
+                   help="overlap / tie precedence, highest first")
     p.add_argument("--voxel_rule", default="majority", choices=VOXEL_RULES, help="voxel code rule")
     p.add_argument("--cleanup", action="store_true", help="apply SpatialLM's cleanup first (labels kept)")
     p.add_argument("--drop_nonfinite", action="store_true", help="drop and count non-finite rows")
     p.add_argument("--groups_out", help="also save the written points' group ids as .npy")
+    p.add_argument("--box_margin", type=float, default=DEFAULT_BOX_MARGIN,
+                   help="oracle: metres added to each box's half-extents (scanned surfaces lie just outside boxes)")
+    p.add_argument("--floor_band", type=float, default=DEFAULT_FLOOR_BAND,
+                   help="oracle: points this close (m) to the floor level are other; 0 turns the floor rule off")
     return p
 
 
@@ -205,6 +300,7 @@ def run(args: argparse.Namespace) -> int:
             label_property=args.label_property, label_map=args.label_map, png=args.png,
             num_bins=args.num_bins, precedence=args.precedence, voxel_rule=args.voxel_rule,
             cleanup=args.cleanup, drop_nonfinite=args.drop_nonfinite, groups_out=args.groups_out,
+            box_margin=args.box_margin, floor_band=args.floor_band,
         )
     except (ValueError, FileNotFoundError, OSError) as e:
         print(f"spatiallm-rgbb colorize: error: {e}", file=sys.stderr)

@@ -3,6 +3,9 @@
 Points are drawn in their code colour (furniture red, wall green, opening blue, scaled by the code
 intensity); black (other) points are drawn dark grey so they show on the white background. Draw
 order is other (smaller), wall, furniture, opening, so thin openings stay visible on top. A legend gives each group's point count.
+An optional layout is drawn over both views in the same (input) frame: walls as their centre
+segments (top view) and outline quads (oblique view) in dark green, doors / windows as rectangles on
+their walls in blue, boxes as oriented outlines in dark red with their class name in the top view.
 Rendering uses matplotlib's Agg canvas directly (no global backend switch, no display needed).
 """
 
@@ -14,6 +17,11 @@ from typing import Optional, Tuple, Union
 import numpy as np
 
 from ..codes import GROUP_NAMES, codes_to_groups, groups_to_codes, validate_codes
+from ..layout import Layout
+
+WALL_LINE = (0.0, 0.4, 0.0)
+OPENING_LINE = (0.0, 0.2, 0.9)
+BOX_LINE = (0.6, 0.0, 0.0)
 
 OTHER_GREY = (0.35, 0.35, 0.35)
 PathLike = Union[str, os.PathLike]
@@ -46,6 +54,7 @@ def render_preview(
     dpi: int = 110,
     elev: float = 35.0,
     azim: float = -60.0,
+    layout: Optional[Layout] = None,
 ) -> str:
     """Write a PNG with a top view (x-y, seen from +z) and an oblique 3D view.
 
@@ -58,6 +67,7 @@ def render_preview(
         seed: subsample seed.
         figsize, dpi: figure size in inches and resolution.
         elev, azim: oblique view angles in degrees.
+        layout: optional layout in metres, in the points' frame, drawn over both views.
 
     Returns:
         the path written.
@@ -110,8 +120,10 @@ def render_preview(
     ax2.view_init(elev=elev, azim=azim)
     ax2.set_xlabel("x (m)")
     ax2.set_ylabel("y (m)")
-    ax2.set_zlabel("z (m)")
+    ax2.set_zlabel("z (m)", labelpad=2)
     ax2.set_title("oblique view")
+    if layout is not None:
+        draw_layout(ax1, ax2, layout)
 
     swatches = [OTHER_GREY, (1, 0, 0), (0, 1, 0), (0, 0, 1)]
     n = max(int(counts.sum()), 1)
@@ -122,14 +134,58 @@ def render_preview(
     fig.legend(handles=handles, loc="lower center", ncol=4, frameon=False)
     if title:
         fig.suptitle(title)
-    fig.subplots_adjust(left=0.06, right=0.98, top=0.90, bottom=0.14, wspace=0.15)
+    fig.subplots_adjust(left=0.06, right=0.94, top=0.90, bottom=0.14, wspace=0.15)
     d = os.path.dirname(os.path.abspath(str(path)))
     os.makedirs(d, exist_ok=True)
     fig.savefig(str(path), dpi=dpi, facecolor="white")
     return str(path)
 
 
-def render_preprocessed(path: PathLike, pre, title: Optional[str] = None, **kwargs) -> str:
+def _opening_quad(o, wall) -> Optional[np.ndarray]:
+    """(4, 3) corners of a door / window rectangle in its wall's plane, None for a zero-length wall."""
+    a = np.array([float(wall.ax), float(wall.ay)])
+    d = np.array([float(wall.bx), float(wall.by)]) - a
+    length = float(np.hypot(*d))
+    if length < 1e-9:
+        return None
+    u = d / length
+    c = np.asarray(o.center, dtype=float)
+    hw, hh = abs(float(o.width)) / 2, abs(float(o.height)) / 2
+    return np.array([[*(c[:2] + su * hw * u), c[2] + sz * hh] for su, sz in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+
+
+def draw_layout(ax_top, ax_3d, layout: Layout) -> None:
+    """Draw a metric layout over a top-view axes and a 3D axes (same frame as the points)."""
+    for w in layout.walls:
+        ax_top.plot([w.ax, w.bx], [w.ay, w.by], color=WALL_LINE, lw=1.5)
+        q = np.array([[w.ax, w.ay, w.az], [w.bx, w.by, w.bz], [w.bx, w.by, w.bz + abs(w.height)],
+                      [w.ax, w.ay, w.az + abs(w.height)], [w.ax, w.ay, w.az]], dtype=float)
+        ax_3d.plot(q[:, 0], q[:, 1], q[:, 2], color=WALL_LINE, lw=0.8)
+    walls = layout.wall_lookup()
+    for o in layout.doors + layout.windows:
+        w = walls.get(o.wall_id)
+        q = None if w is None else _opening_quad(o, w)
+        if q is None:
+            continue
+        ax_top.plot(q[:2, 0], q[:2, 1], color=OPENING_LINE, lw=3.0)
+        q = np.vstack([q, q[:1]])
+        ax_3d.plot(q[:, 0], q[:, 1], q[:, 2], color=OPENING_LINE, lw=1.2)
+    for b in layout.bboxes:
+        k = b.corners()
+        ring = [0, 1, 2, 3, 0]
+        ax_top.plot(k[ring, 0], k[ring, 1], color=BOX_LINE, lw=0.9)
+        ax_top.text(float(b.center[0]), float(b.center[1]), b.class_name, fontsize=6, color=BOX_LINE,
+                    ha="center", va="center")
+        for loop in ([0, 1, 2, 3, 0], [4, 5, 6, 7, 4]):
+            ax_3d.plot(k[loop, 0], k[loop, 1], k[loop, 2], color=BOX_LINE, lw=0.6)
+        for i in range(4):
+            ax_3d.plot(k[[i, i + 4], 0], k[[i, i + 4], 1], k[[i, i + 4], 2], color=BOX_LINE, lw=0.6)
+
+
+def render_preprocessed(path: PathLike, pre, title: Optional[str] = None, layout: Optional[Layout] = None,
+                        **kwargs) -> str:
     """Preview of what the model sees: the kept voxel points of a :class:`~.preprocess.Preprocessed`
-    (shifted xyz, columns 3:6) in their voxel codes (columns 9:12)."""
-    return render_preview(path, pre.point_cloud[:, 3:6], codes=pre.point_cloud[:, 9:12], title=title, **kwargs)
+    in their voxel codes (columns 9:12), moved back to the input frame (shifted xyz + ``pre.offset``),
+    with an optional ``layout`` in the input frame drawn over them."""
+    xyz = pre.point_cloud[:, 3:6].astype(np.float64) + np.asarray(pre.offset, dtype=np.float64)[None, :]
+    return render_preview(path, xyz, codes=pre.point_cloud[:, 9:12], title=title, layout=layout, **kwargs)
