@@ -10,12 +10,22 @@ Run with ``spatiallm-rgbb quickstart`` or ``python examples/quickstart.py``.
 from __future__ import annotations
 
 import argparse
+import shutil
 import tempfile
 import time
 from pathlib import Path
 from typing import Optional
 
 import torch
+from transformers import Trainer, TrainerCallback, TrainingArguments
+
+from . import RGBBConfig, last_loss_terms, print_trainable_parameters, save_adapter, unwrap, wrap
+from .data import LayoutDataset, PointCloudCollator, SceneRecord
+from .data.tiny_scene import tiny_room
+from .models.reference import build_reference_host
+
+#: the regularizer weights the quickstart trains with (printed at the start)
+QUICKSTART_LAMBDAS = {"lambda_ratio": 0.05, "lambda_budget": 0.05, "lambda_entropy": 0.01}
 
 
 def run_quickstart(
@@ -23,27 +33,37 @@ def run_quickstart(
 ) -> dict:
     """Run the quickstart; returns what it measured (losses per step, max logit difference after reload, ...).
 
+    ``out_dir``: where the Trainer output and the adapter go; None: a temporary folder, removed at the end
+    (``adapter_dir`` in the result then names a folder that no longer exists).
     ``threads``: torch intra-op threads (1 by default: the tiny model is fastest on one thread, and on a busy
     machine several threads spin-wait); None leaves torch's setting alone.
     """
-    from transformers import Trainer, TrainerCallback, TrainingArguments
-
-    import spatiallm_rgbb
-    from spatiallm_rgbb.data import LayoutDataset, PointCloudCollator, SceneRecord
-    from spatiallm_rgbb.data.tiny_scene import tiny_room
-    from spatiallm_rgbb.models.reference import build_reference_host
-
     say = print if verbose else (lambda *a, **k: None)
     t0 = time.perf_counter()
     if threads is not None:
         torch.set_num_threads(int(threads))
     torch.manual_seed(seed)
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="rgbb_quickstart_"))
+    try:
+        return _run(out, steps, seed, say, t0, keep=out_dir is not None)
+    finally:
+        if out_dir is None:
+            shutil.rmtree(out, ignore_errors=True)
+
+
+def _run(out: Path, steps: int, seed: int, say, t0: float, keep: bool) -> dict:
+    """The quickstart's steps (see the module docstring); ``out`` exists and is the caller's to clean up.
+
+    One straight script of six numbered steps, kept in one function so it reads like the README (over 80 lines).
+    """
+    verbose = say is print
 
     # 1. a loaded host (here: the reference tiny host with random weights) and ONE line to wrap it
     model, tokenizer = build_reference_host("tiny", seed=seed)
-    model = spatiallm_rgbb.wrap(model, spatiallm_rgbb.RGBBConfig(lambda_ratio=0.05, lambda_budget=0.05, lambda_entropy=0.01))
-    spatiallm_rgbb.print_trainable_parameters(model) if verbose else None
+    say("regularizer weights: " + ", ".join(f"{k} {v}" for k, v in QUICKSTART_LAMBDAS.items())
+        + " (loss = L_AR + lambda_ratio * ratio + lambda_budget * budget - lambda_entropy * entropy)")
+    model = wrap(model, RGBBConfig(**QUICKSTART_LAMBDAS))
+    print_trainable_parameters(model) if verbose else None
 
     # 2. a small room coloured from its layout (oracle RGBB), preprocessed like SpatialLM
     room = tiny_room(step=0.12, seed=seed)
@@ -59,15 +79,16 @@ def run_quickstart(
     batch = collator([sample])
     model.train()
     loss = model(**batch).loss
-    terms = spatiallm_rgbb.last_loss_terms(model)
-    say(f"forward: loss {float(loss):.4f} = L_AR {float(terms['loss_ar']):.4f} + ratio/budget/entropy terms")
+    terms = last_loss_terms(model)
+    say(f"forward: loss {loss.detach().item():.4f} = L_AR {terms['loss_ar'].detach().item():.4f} "
+        "+ ratio/budget/entropy terms")
 
     # 4. a few stock HF Trainer steps, printing each loss term
     history = []
 
     class PrintTerms(TrainerCallback):
         def on_step_end(self, args, state, control, **kwargs):
-            t = spatiallm_rgbb.last_loss_terms(model)
+            t = last_loss_terms(model)
             row = {k: float(t[k]) for k in ("loss", "loss_ar", "loss_ratio", "loss_budget", "entropy")}
             history.append(row)
             say(f"  step {state.global_step}: " + "  ".join(f"{k} {v:.4f}" for k, v in row.items()))
@@ -89,32 +110,37 @@ def run_quickstart(
     say(f"generated: {text!r}")
 
     # 6. save the adapter, reload it into a fresh host, compare logits
-    adapter_dir = spatiallm_rgbb.save_adapter(model, out / "adapter")
+    adapter_dir = save_adapter(model, out / "adapter")
     fresh, _ = build_reference_host("tiny", tokenizer=tokenizer, seed=seed)
     with torch.no_grad():
         # the host's own weights changed during training too; copy them, then restore the adapter alone
         fresh.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("rgbb.")})
-    spatiallm_rgbb.wrap(fresh, adapter=adapter_dir)
+    wrap(fresh, adapter=adapter_dir)
     with torch.no_grad():
         a = model(**prompt, point_clouds=sample["point_clouds"][None]).logits
         b = fresh(**prompt, point_clouds=sample["point_clouds"][None]).logits
     diff = float((a - b).abs().max())
-    say(f"saved adapter to {adapter_dir} ({sorted(p.name for p in adapter_dir.iterdir())}); reload max |dlogit| {diff:.2e}")
-    spatiallm_rgbb.unwrap(model)
+    where = adapter_dir if keep else "a temporary folder (removed at the end; --out keeps it)"
+    say(f"saved adapter to {where} ({sorted(p.name for p in adapter_dir.iterdir())}); reload max |dlogit| {diff:.2e}")
+    unwrap(model)
     elapsed = time.perf_counter() - t0
     say(f"done in {elapsed:.1f} s")
-    return {"history": history, "reload_max_abs_diff": diff, "generated": text, "adapter_dir": str(adapter_dir), "seconds": elapsed}
+    return {"history": history, "reload_max_abs_diff": diff, "generated": text, "adapter_dir": str(adapter_dir),
+            "adapter_files": sorted(p.name for p in adapter_dir.iterdir()), "seconds": elapsed}
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("quickstart", help="wrap the tiny reference host, train a few steps, generate, save/reload")
-    p.add_argument("--out", default=None, help="output folder (default: a temporary folder)")
+    """Add the ``quickstart`` subcommand; dispatch with :func:`run`."""
+    p = subparsers.add_parser("quickstart", help="wrap the tiny reference host, train a few steps, generate, save/reload",
+                              description=__doc__)
+    p.add_argument("--out", default=None, help="output folder to keep (default: a temporary folder, removed at the end)")
     p.add_argument("--steps", type=int, default=4, help="Trainer steps")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the host's weights, the room and the Trainer")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the tiny model is fastest on 1)")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run the quickstart; exit code 0 when the reloaded adapter gives identical logits, else 1."""
     result = run_quickstart(args.out, steps=args.steps, seed=args.seed, threads=args.threads)
     return 0 if result["reload_max_abs_diff"] == 0.0 else 1

@@ -1,30 +1,170 @@
-"""The console script wiring and the quickstart (the README's main command)."""
+"""The console script: every command registered and importable, shared conventions, top-level errors; the quickstart."""
 
 from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import warnings
 
 import pytest
 
 from spatiallm_rgbb import cli
+from spatiallm_rgbb.cliutils import (
+    MissingDependency,
+    apply_conventions,
+    convention_problems,
+    require,
+    strip_markup,
+)
 
 
-def test_every_command_is_registered():
-    parser = cli.build_parser()
-    sub = next(a for a in parser._actions if a.dest == "command")
-    names = set(sub.choices)
-    assert {"quickstart", "colorize", "eval", "control-eval"} <= names, names
+def _choices(parser):
+    return next(a for a in parser._actions if a.dest == "command").choices
 
 
-def test_no_command_prints_help_and_fails(capsys):
+@pytest.mark.parametrize("cmd", cli.COMMANDS, ids=[c.name for c in cli.COMMANDS])
+def test_every_registered_command_imports_and_its_help_works(cmd, capsys):
+    register, run = cli.load_command(cmd)
+    assert callable(register) and callable(run)
+    with pytest.raises(SystemExit) as info:
+        cli.main([cmd.name, "--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: spatiallm-rgbb {cmd.name}")
+    parser = cli.build_parser([cmd.name])
+    assert convention_problems(_choices(parser)[cmd.name]) == []
+
+
+def test_top_level_help_lists_every_command_without_importing_them(capsys):
     assert cli.main([]) == 2
-    assert "usage: spatiallm-rgbb" in capsys.readouterr().out
+    err = capsys.readouterr().err
+    assert "usage: spatiallm-rgbb" in err
+    for cmd in cli.COMMANDS:
+        assert cmd.name in err
+    parser = cli.build_parser([])
+    assert set(_choices(parser)) == {c.name for c in cli.COMMANDS}
+    assert {"quickstart", "colorize", "infer", "eval", "control-eval", "bench", "synth"} <= set(
+        _choices(parser))
+
+
+def test_help_does_not_import_torch_heavy_command_modules():
+    code = ("import sys, spatiallm_rgbb.cli as c; c.build_parser([]); "
+            "heavy = [m for m in ('spatiallm_rgbb.infer', 'spatiallm_rgbb.bench.command', 'spatiallm_rgbb.eval.command',"
+            " 'spatiallm_rgbb.quickstart', 'spatiallm_rgbb.data.colorize') if m in sys.modules]; print(heavy)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_a_missing_command_module_is_an_error_not_skipped(capsys):
+    ghost = cli.Command("ghost", "spatiallm_rgbb.no_such_module", "a command whose module is not installed")
+    with pytest.raises(cli.CommandImportError, match="ghost.*spatiallm_rgbb.no_such_module"):
+        cli.load_command(ghost)
+    with pytest.raises(cli.CommandImportError, match="ghost"):
+        cli.build_parser(["ghost"], commands=(*cli.COMMANDS, ghost))
+    half = cli.Command("half", "spatiallm_rgbb.cliutils", "a module without the functions")
+    with pytest.raises(cli.CommandImportError, match="register"):
+        cli.load_command(half)
+
+
+def _fake_commands(exc):
+    """A command list with one extra command 'boom' (a real module: this test file's helpers) raising ``exc``."""
+    mod = type(sys)("rgbb_boom_cmd")
+
+    def register(subparsers):
+        p = subparsers.add_parser("boom", help="raise")
+        p.add_argument("--what", default="x", help="anything")
+        return p
+
+    def run(args):
+        raise exc
+
+    mod.register, mod.run = register, run
+    sys.modules["rgbb_boom_cmd"] = mod
+    return (cli.Command("boom", "rgbb_boom_cmd", "raise"),)
+
+
+@pytest.mark.parametrize("exc, code, text", [
+    (ValueError("scene.ply: 3 of 10 points\nhave NaN"), 2, "spatiallm-rgbb boom: error: scene.ply: 3 of 10 points have NaN"),
+    (FileNotFoundError(2, "No such file or directory", "x.ply"), 2, "x.ply"),
+    (MissingDependency("reading PLY needs open3d; install it with: pip install spatiallm-rgbb[io]"), 2,
+     "pip install spatiallm-rgbb[io]"),
+    (ModuleNotFoundError("No module named 'rerun'", name="rerun"), 2, "pip install spatiallm-rgbb[viz]"),
+    (RuntimeError("boom"), 1, "unexpected RuntimeError: boom (rerun with --debug"),
+])
+def test_errors_are_one_line_without_traceback(monkeypatch, capsys, exc, code, text):
+    monkeypatch.setattr(cli, "COMMANDS", _fake_commands(exc))
+    monkeypatch.delenv(cli.DEBUG_ENV, raising=False)
+    assert cli.main(["boom"]) == code
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "error:" in lines[0] and text in lines[0], err
+
+
+def test_debug_shows_the_traceback(monkeypatch):
+    monkeypatch.setattr(cli, "COMMANDS", _fake_commands(RuntimeError("boom")))
+    with pytest.raises(RuntimeError, match="boom"):
+        cli.main(["boom", "--debug"])
+    monkeypatch.setenv(cli.DEBUG_ENV, "1")
+    with pytest.raises(RuntimeError, match="boom"):
+        cli.main(["boom"])
+
+
+def test_conventions_snake_case_shown_kebab_case_hidden_alias():
+    p = argparse.ArgumentParser(prog="x")
+    p.add_argument("--pred_dir", required=True, help="predictions (``*.txt``), see :func:`spatiallm_rgbb.eval`")
+    p.add_argument("--points-per-m2", type=float, default=300.0, help="surface density")
+    p.add_argument("--tiny", action="store_true", help="small scenes")
+    apply_conventions(p)
+    assert p.parse_args(["--pred-dir", "a", "--points_per_m2", "5"]).pred_dir == "a"
+    assert p.parse_args(["--pred_dir", "a", "--points-per-m2", "5"]).points_per_m2 == 5.0
+    text = p.format_help()
+    assert "--pred_dir" in text and "--pred-dir" not in text
+    assert "--points_per_m2" in text and "--points-per-m2" not in text
+    assert "(default: 300.0)" in text and "``" not in text and ":func:" not in text
+    assert "(default: False)" not in text
+    assert convention_problems(p) == []
+    q = argparse.ArgumentParser(prog="y")
+    q.add_argument("--no-help")
+    q.add_argument("--marked", help="see ``x``")
+    problems = convention_problems(q)
+    assert any("--no-help has no help text" in x for x in problems)
+    assert any("--no-help is shown in kebab-case" in x for x in problems)
+    assert any("reST markup" in x for x in problems)
+    assert strip_markup(":class:`~a.B` and ``c``") == "B and c"
+
+
+def test_require_names_the_extra():
+    assert require("json", "testing").dumps([]) == "[]"
+    with pytest.raises(MissingDependency, match=r"pip install spatiallm-rgbb\[viz\]"):
+        require("rerun_not_installed_xyz", "the viewer", extra="viz")
+
+
+def test_python_dash_m_runs_the_cli():
+    proc = subprocess.run([sys.executable, "-m", "spatiallm_rgbb", "--version"], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.startswith("spatiallm-rgbb ")
+    proc = subprocess.run([sys.executable, "-m", "spatiallm_rgbb", "colorize", "--pcd", "missing.ply", "--layout",
+                           "missing.txt", "--out", "o.ply"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().count("\n") == 0 and "error:" in proc.stderr and "missing.ply" in proc.stderr
 
 
 @pytest.mark.slow
-def test_quickstart_trains_generates_and_reloads_identically(tmp_path):
-    from spatiallm_rgbb.quickstart import run_quickstart
+def test_quickstart_trains_generates_reloads_and_cleans_up(capsys):
+    from spatiallm_rgbb.quickstart import QUICKSTART_LAMBDAS, run_quickstart
 
-    result = run_quickstart(str(tmp_path), steps=2, verbose=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = run_quickstart(None, steps=2)
+    out = capsys.readouterr().out
+    assert not [w for w in caught if issubclass(w.category, UserWarning)], [str(w.message) for w in caught]
+    for k, v in QUICKSTART_LAMBDAS.items():
+        assert f"{k} {v}" in out
     assert len(result["history"]) == 2
     assert all(set(r) == {"loss", "loss_ar", "loss_ratio", "loss_budget", "entropy"} for r in result["history"])
     assert result["reload_max_abs_diff"] == 0.0
-    assert sorted(p.name for p in (tmp_path / "adapter").iterdir()) == ["rgbb_adapter.safetensors", "rgbb_config.json"]
+    assert result["adapter_files"] == ["rgbb_adapter.safetensors", "rgbb_config.json"]
+    from pathlib import Path
+
+    assert not Path(result["adapter_dir"]).parent.exists()  # the temporary folder is gone

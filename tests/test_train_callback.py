@@ -53,8 +53,9 @@ def test_terms_are_logged_add_up_to_the_trainer_loss_and_reach_later_callbacks(t
         assert r["routing_furniture"] + r["routing_wall"] + r["routing_opening"] == pytest.approx(1.0, abs=1e-5)
     # the regularizers moved the total away from L_AR
     assert all(abs(r["loss_total"] - r["loss_ar"]) > 1e-3 for r in rows)
-    # a callback listed before the logging callback never sees the keys, one after it does
-    assert before.seen and not any("loss_ar" in s for s in before.seen)
+    # the logging callback moves itself first: callbacks listed before and after it both see the keys
+    assert trainer.callback_handler.callbacks[0].__class__ is RGBBLoggingCallback
+    assert len(before.seen) == 2 and all("loss_ar" in s for s in before.seen)
     assert len(after.seen) == 2 and all("loss_ar" in s for s in after.seen)
     # the hook is removed when training ends
     assert not any(isinstance(getattr(h, "__self__", None), RGBBLoggingCallback)
@@ -170,3 +171,39 @@ def test_forwards_that_skip_module_hooks_are_still_logged_with_a_warning(tmp_pat
         assert all(k in r for k in KEYS)
         _check_sum(r)
         assert r["loss_total"] == pytest.approx(r["loss"], abs=6e-5)
+
+
+def test_standard_trainer_with_tensorboard_logs_every_term(tmp_path):
+    """``Trainer(callbacks=[RGBBLoggingCallback()], report_to=["tensorboard"])``: the terms are in the event file."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    logdir = tmp_path / "tb"
+    overrides = {"report_to": ["tensorboard"], "max_steps": 2}
+    try:  # transformers 5 reads the folder from TENSORBOARD_LOGGING_DIR / output_dir; 4.46 takes logging_dir
+        trainer = make_trainer(build_host(), make_dataset(make_samples(2)), str(tmp_path / "out"),
+                               callbacks=[RGBBLoggingCallback(prefix="rgbb/")], logging_dir=str(logdir), **overrides)
+    except TypeError:
+        import os
+
+        os.environ["TENSORBOARD_LOGGING_DIR"] = str(logdir)
+        try:
+            trainer = make_trainer(build_host(), make_dataset(make_samples(2)), str(tmp_path / "out"),
+                                   callbacks=[RGBBLoggingCallback(prefix="rgbb/")], **overrides)
+        finally:
+            os.environ.pop("TENSORBOARD_LOGGING_DIR", None)
+    trainer.train()
+    events = sorted(tmp_path.rglob("events.out.tfevents.*"))
+    assert events, sorted(str(p) for p in tmp_path.rglob("*"))
+    scalars = {}
+    for ev in events:
+        acc = EventAccumulator(str(ev))
+        acc.Reload()
+        for t in acc.Tags()["scalars"]:
+            scalars.setdefault(t, []).extend(e.value for e in acc.Scalars(t))
+    for k in KEYS:
+        assert any(t.endswith(f"rgbb/{k}") for t in scalars), (k, sorted(scalars))
+    # the values written are the ones in the Trainer's log history
+    row = train_logs(trainer)[-1]
+    tag = next(t for t in scalars if t.endswith("rgbb/loss_ar"))
+    assert len(scalars[tag]) == 2 and scalars[tag][-1] == pytest.approx(row["rgbb/loss_ar"], rel=1e-5)

@@ -1,4 +1,7 @@
-"""``python -m spatiallm_rgbb.synth OUT_DIR --scenes N --seed S [--tiny] [--overwrite]``: write a dataset."""
+"""``spatiallm-rgbb synth OUT_DIR --scenes N --seed S [--tiny] [--overwrite]``: write a synthetic dataset.
+
+Also ``python -m spatiallm_rgbb.synth ...``.
+"""
 
 from __future__ import annotations
 
@@ -10,16 +13,27 @@ from .config import SceneConfig
 from .dataset import write_dataset
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m spatiallm_rgbb.synth", description=__doc__)
-    p.add_argument("out_dir")
-    p.add_argument("--scenes", type=int, default=100, help="number of scenes (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``synth`` options to a parser."""
+    p.add_argument("out_dir", help="output folder (pcd/, layout/, labels/, split and metadata files)")
+    p.add_argument("--scenes", type=int, default=100, help="number of scenes")
+    p.add_argument("--seed", type=int, default=0, help="dataset seed")
     p.add_argument("--tiny", action="store_true", help="small single-room scenes (~3-5k points)")
-    p.add_argument("--points-per-m2", type=float, default=None, help="surface density (default: the preset's)")
-    p.add_argument("--split", type=float, nargs=3, default=(0.7, 0.15, 0.15), metavar=("TRAIN", "VAL", "TEST"))
-    p.add_argument("--overwrite", action="store_true")
-    a = p.parse_args(argv)
+    p.add_argument("--points_per_m2", type=float, default=None, help="surface density (default: the preset's)")
+    p.add_argument("--split", type=float, nargs=3, default=(0.7, 0.15, 0.15), metavar=("TRAIN", "VAL", "TEST"),
+                   help="train / val / test fractions")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
+    return p
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the ``synth`` subcommand to an argparse subparsers object; dispatch with :func:`run`."""
+    p = subparsers.add_parser("synth", help="write a seeded synthetic dataset", description=__doc__)
+    return add_arguments(p)
+
+
+def run(a: argparse.Namespace) -> int:
+    """Write the dataset; prints a summary; returns 0, or 2 on bad input."""
     cfg = SceneConfig.tiny() if a.tiny else SceneConfig.default()
     if a.points_per_m2 is not None:
         try:
@@ -36,6 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     n = sum(int(r["num_points"]) for r in rows)
     print(f"wrote {len(rows)} scenes ({n} points) to {a.out_dir} in {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Standalone entry: ``python -m spatiallm_rgbb.synth ...``."""
+    from ..cliutils import apply_conventions
+
+    p = argparse.ArgumentParser(prog="python -m spatiallm_rgbb.synth", description=__doc__)
+    return run(apply_conventions(add_arguments(p)).parse_args(argv))
 
 
 if __name__ == "__main__":

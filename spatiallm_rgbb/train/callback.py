@@ -23,8 +23,11 @@ l_e * entropy`` holds for every logged row, and ``loss_total`` equals the Traine
 ``torch.distributed`` the sums are all-reduced across ranks before dividing, so every rank logs the global values.
 
 Ordering matters for TensorBoard / W&B: the Trainer puts ``callbacks=[...]`` *after* its reporting callbacks, which
-then write their logs before this callback has added its keys. :func:`add_rgbb_callbacks` inserts the callback
-first; the values always reach ``trainer.state.log_history`` and the progress bar.
+would write their logs before this callback has added its keys. So the callback moves itself to the front of the
+Trainer's callback list when the Trainer announces it (``on_init_end`` at the end of ``Trainer.__init__``, and again
+at ``on_train_begin`` for one added later with ``trainer.add_callback``): the standard
+``Trainer(callbacks=[RGBBLoggingCallback()], report_to=["tensorboard"])`` logs every RGBB term to TensorBoard.
+:func:`add_rgbb_callbacks` inserts it first directly. The values always reach ``trainer.state.log_history``.
 
 The values are read by a forward hook on the host. Where the host's module hooks do not run (a PEFT tuner calling
 ``model.forward`` directly, as peft 0.13 does unless :func:`~spatiallm_rgbb.train.route_tuner_through_call` was
@@ -34,11 +37,13 @@ applied), the callback notices from the host's call counter, warns once and logs
 from __future__ import annotations
 
 import inspect
+import sys
 from typing import Any, Dict, List, Optional
 
 import torch
 from torch import nn
 from transformers import TrainerCallback
+from transformers.trainer_callback import CallbackHandler
 
 from ..hooks.loss import RegularizerLossHook
 from ..wrap import get_plugin, is_wrapped, last_loss_terms
@@ -155,8 +160,35 @@ class RGBBLoggingCallback(TrainerCallback):
         self._pending.clear()
         self._acc = rows if self._acc is None else self._acc + rows.to(self._acc.device)
 
+    # ------------------------------------------------------------------------------------------ ordering
+    def _move_to_front(self) -> bool:
+        """Put this callback first in the calling Trainer's ``CallbackHandler`` (found on the call stack: the
+        handler's ``call_event`` is what calls every callback); returns whether it was found.
+
+        Safe while the handler iterates over its list: the entries after this one keep their positions, so no
+        callback is skipped or called twice for the event in progress.
+        """
+        frame = sys._getframe(1)
+        while frame is not None:
+            handler = frame.f_locals.get("self")
+            if isinstance(handler, CallbackHandler):
+                cbs = handler.callbacks
+                for i, cb in enumerate(cbs):
+                    if cb is self:
+                        if i:
+                            cbs.insert(0, cbs.pop(i))
+                        return True
+                return False
+            frame = frame.f_back
+        return False
+
     # ------------------------------------------------------------------------------------------ events
+    def on_init_end(self, args, state, control, **kwargs):
+        self._move_to_front()
+        return control
+
     def on_train_begin(self, args, state, control, model=None, **kwargs):
+        self._move_to_front()
         if model is None:
             raise ValueError("RGBBLoggingCallback needs the model in on_train_begin (the Trainer passes it)")
         self._remove_hook()
