@@ -164,7 +164,7 @@ def test_quickstart_trains_generates_reloads_and_cleans_up(capsys):
     assert len(result["history"]) == 2
     assert all(set(r) == {"loss", "loss_ar", "loss_ratio", "loss_budget", "entropy"} for r in result["history"])
     assert result["reload_max_abs_diff"] == 0.0
-    assert result["adapter_files"] == ["rgbb_adapter.safetensors", "rgbb_config.json"]
+    assert result["adapter_files"] == ["README.md", "rgbb_adapter.safetensors", "rgbb_config.json"]
     from pathlib import Path
 
     assert not Path(result["adapter_dir"]).parent.exists()  # the temporary folder is gone
