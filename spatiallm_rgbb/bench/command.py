@@ -41,17 +41,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variants", nargs="+", default=None, choices=[v.name for v in VARIANTS], metavar="NAME",
                    help=f"variants to run (default all): {' '.join(v.name for v in VARIANTS)}")
     p.add_argument("--steps", type=int, default=None, help="training steps per variant")
-    p.add_argument("--pretrain-steps", type=int, default=None,
+    p.add_argument("--pretrain_steps", type=int, default=None,
                    help="raw-input pretraining steps of the shared host per encoder (0: variants train from scratch)")
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--num-bins", type=int, default=None, help="host num_bins (grid and layout bins: 32 m / num_bins)")
-    p.add_argument("--max-test-scenes", type=int, default=None)
-    p.add_argument("--max-new-tokens", type=int, default=None)
+    p.add_argument("--batch_size", type=int, default=None, help="training batch size (default: the preset's)")
+    p.add_argument("--num_bins", type=int, default=None, help="host num_bins (grid and layout bins: 32 m / num_bins)")
+    p.add_argument("--max_test_scenes", type=int, default=None, help="evaluate only the first test scenes (default: the preset's)")
+    p.add_argument("--max_new_tokens", type=int, default=None, help="greedy decoding budget per scene (default: from the answers' lengths)")
     p.add_argument("--jobs", type=int, default=None, help="parallel worker processes (default 1)")
     p.add_argument("--threads", type=int, default=None, help="torch threads per process (default 1)")
     p.add_argument("--lr", type=float, default=None, help="learning rate (every variant)")
-    p.add_argument("--no-controls", action="store_true", help="skip the inference-only controls")
-    p.add_argument("--report-only", action="store_true", help="rebuild the report from finished tasks, train nothing")
+    p.add_argument("--no_controls", action="store_true", help="skip the inference-only controls")
+    p.add_argument("--report_only", action="store_true", help="rebuild the report from finished tasks, train nothing")
 
 
 def config_from_args(args: argparse.Namespace) -> BenchConfig:

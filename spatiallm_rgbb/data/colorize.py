@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import io
 import os
+import re
 import sys
 import tempfile
 import warnings
@@ -32,7 +33,9 @@ from ..codes import GROUP_NAMES
 from ..layout import Layout
 from .groups import GroupLike, default_label_map, labels_to_groups, load_label_map, normalize_class_name, parse_precedence
 from .oracle import DEFAULT_BOX_MARGIN, DEFAULT_FLOOR_BAND, oracle_labels
-from .preprocess import DEFAULT_NUM_BINS, grid_size_for, nonfinite_rows, preprocess_point_cloud
+from .ply import cleanup as do_cleanup
+from .ply import read_point_cloud, write_point_cloud
+from .preprocess import DEFAULT_NUM_BINS, grid_size_for, preprocess_point_cloud
 from .voxel import VOXEL_RULES
 
 
@@ -142,6 +145,26 @@ def layout_notes(layout: Layout, where: str) -> List[str]:
     return notes
 
 
+def _read(pcd: str, label_property: Optional[str], labels: Optional[str], drop_nonfinite: bool):
+    """(points, colours, labels, points in the file, rows dropped for non-finite coordinates)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            cloud = read_point_cloud(pcd, label_property=label_property, labels_path=labels,
+                                     drop_nonfinite=drop_nonfinite)
+        except ValueError as exc:
+            raise ValueError(str(exc).replace("pass drop_nonfinite=True", "pass --drop_nonfinite")) from None
+    n_bad = 0
+    for w in caught:
+        m = re.search(r"dropped (\d+) of (\d+) points", str(w.message))
+        if m:
+            n_bad = int(m.group(1))
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    pts = cloud.points
+    return pts, cloud.colors_or_black, cloud.labels, pts.shape[0] + n_bad, n_bad
+
+
 def _oracle_groups(pts: np.ndarray, layout_path: str, prec, box_margin: float, floor_band: float):
     with open(layout_path, "r", encoding="utf-8") as f:
         text = f.read()
@@ -150,6 +173,13 @@ def _oracle_groups(pts: np.ndarray, layout_path: str, prec, box_margin: float, f
         lay = Layout.from_text(text, source=layout_path)
         res = oracle_labels(pts, lay, precedence=prec, box_margin=box_margin, floor_band=floor_band,
                             where=layout_path)
+    nonfinite = [w for w in lay.warnings if "not a finite number" in w.reason]
+    if nonfinite:  # the parser skips such a line; its points would silently lose their colour
+        shown = "; ".join(f"line {w.line_number}: {w.reason.replace('skipped: ', '')}" for w in nonfinite[:3])
+        raise ValueError(
+            f"{layout_path}: {len(nonfinite)} entities have NaN / inf numbers ({shown}); every number must be "
+            "finite (metres, radians)"
+        )
     notes = [f"{layout_path}:{w.line_number}: {w.reason}" for w in lay.warnings]
     notes += layout_notes(lay, layout_path)
     return res.groups, notes + res.warnings, lay
@@ -194,9 +224,6 @@ def colorize(
         box_margin: oracle: metres added to each box's half-extents (see :mod:`.oracle`).
         floor_band: oracle: points this close (m) to the floor level are other (0: off).
     """
-    from .ply import cleanup as do_cleanup
-    from .ply import read_point_cloud, write_point_cloud
-
     sources = [x is not None for x in (layout, labels, label_property)]
     if sum(sources) != 1:
         raise ValueError("give exactly one semantic source: --layout, --labels or --label_property")
@@ -206,21 +233,7 @@ def colorize(
               "--label_map": label_map if isinstance(label_map, str) and label_map != "groups" else None}
     check_outputs(inputs, {"--out": out, "--png": png, "--groups_out": groups_out})
     prec = parse_precedence(precedence)
-    cloud = read_point_cloud(pcd, label_property=label_property, labels_path=labels)
-    pts, colors, labs = cloud.points, cloud.colors_or_black, cloud.labels
-    n = pts.shape[0]
-    bad = nonfinite_rows(pts)
-    n_bad = int(bad.sum())
-    if n_bad:
-        if not drop_nonfinite:
-            raise ValueError(
-                f"{pcd}: {n_bad} of {n} points have non-finite coordinates (first at row "
-                f"{int(np.flatnonzero(bad)[0])}); pass --drop_nonfinite to drop and count them"
-            )
-        pts, colors = pts[~bad], colors[~bad]
-        labs = None if labs is None else labs[~bad]
-        if pts.shape[0] == 0:
-            raise ValueError(f"{pcd}: all {n} points have non-finite coordinates")
+    pts, colors, labs, n, n_bad = _read(pcd, label_property, labels, drop_nonfinite)
 
     notes: List[str] = []
     lay: Optional[Layout] = None

@@ -45,20 +45,14 @@ from torch import nn
 from transformers import TrainerCallback
 from transformers.trainer_callback import CallbackHandler
 
+from ..containers import find_wrapped_host  # noqa: F401 - re-exported: the one public lookup
 from ..hooks.loss import RegularizerLossHook
-from ..containers import find_wrapped_host as _find_wrapped_host
 from ..wrap import get_plugin, last_loss_terms
 
 TERM_KEYS = ("loss_ratio", "loss_budget", "entropy")
 ROUTING_KEYS = ("routing_furniture", "routing_wall", "routing_opening")
 # order of the packed accumulator: weight, total, ar, ratio, budget, entropy, mass x3, micro-batches, with-terms weight
 _SLOTS = 11
-
-
-def find_wrapped_host(model: nn.Module) -> nn.Module:
-    """The wrapped host inside ``model`` (itself, or inside a PEFT / DDP container); see
-    :func:`spatiallm_rgbb.find_wrapped_host`, which this is."""
-    return _find_wrapped_host(model)
 
 
 def _argument(signature: Optional[inspect.Signature], name: str, args: tuple, kwargs: dict) -> Any:

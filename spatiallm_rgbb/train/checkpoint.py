@@ -34,7 +34,7 @@ from ..config import RGBBConfig
 from ..models.registration import register_reference_host
 from ..module import PLUGIN_ATTR
 from ..wrap import get_plugin, unwrap, wrap
-from .callback import find_wrapped_host
+from ..containers import find_wrapped_host
 
 PathLike = Union[str, os.PathLike]
 ADAPTER_SUBDIR = "rgbb_adapter"
