@@ -44,6 +44,8 @@ COMMANDS: tuple = (
             "wrap the tiny reference host, train a few steps, generate, save and reload"),
     Command("colorize", "spatiallm_rgbb.data.colorize",
             "colour a point cloud with its RGBB code (from a layout or labels)"),
+    Command("visualize", "spatiallm_rgbb.viz.command",
+            "view a cloud, its RGBB code, ground truth and prediction in rerun"),
     Command("infer", "spatiallm_rgbb.infer",
             "predict layouts with a SpatialLM-style host and an RGBB adapter"),
     Command("eval", "spatiallm_rgbb.eval.command",
