@@ -291,3 +291,33 @@ def test_restore_refuses_to_drop_a_later_replacement(trees):
         compat.disable()
     assert ops.get_current_stream is someone_elses and compat.active() == []
     ops.get_current_stream = original
+
+
+# ---------------------------------------------------------------------------------------------- infer --compat
+def test_infer_compat_flag_applies_the_fixes_for_the_run_only(trees, tmp_path, caplog):
+    """``infer --compat`` on a real saved host: the needed fixes are logged once each and undone after the run."""
+    from ddp_worker import build_host, tokenizer
+
+    from spatiallm_rgbb.data.ply import write_point_cloud
+    from spatiallm_rgbb.data.tiny_scene import tiny_room
+    from spatiallm_rgbb.infer import main as infer_main
+
+    build_host(wrap=False).save_pretrained(str(tmp_path / "model"))
+    tokenizer().save_pretrained(str(tmp_path / "model"))
+    room = tiny_room(step=0.5)
+    write_point_cloud(str(tmp_path / "scene.ply"), room.points, colors=room.colors)
+    before = _vars(trees.ops)
+    argv = ["-p", str(tmp_path / "scene.ply"), "-o", str(tmp_path / "out.txt"), "-m", str(tmp_path / "model"),
+            "--greedy", "--max_new_tokens", "4", "--device", "cpu", "--inference_dtype", "float32",
+            "-t", str(tmp_path / "none.txt")]
+    (tmp_path / "none.txt").write_text("")
+    with caplog.at_level(logging.WARNING, logger="spatiallm_rgbb.compat"):
+        assert infer_main(argv) == 0
+    assert [r for r in caplog.records if r.name == "spatiallm_rgbb.compat"] == []  # opt-in: nothing without --compat
+    with caplog.at_level(logging.WARNING, logger="spatiallm_rgbb.compat"):
+        assert infer_main(argv + ["--compat"]) == 0
+    applied = [r.getMessage().split(":")[0] for r in caplog.records if r.name == "spatiallm_rgbb.compat"]
+    expected = [f"compat fix {n}" for n, why in compat.needed("cpu").items() if why is not None]
+    assert applied == expected and len(applied) >= 3
+    assert (tmp_path / "out.txt").is_file()
+    assert compat.active() == [] and _same(_vars(trees.ops), before)

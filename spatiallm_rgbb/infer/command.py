@@ -26,6 +26,7 @@ import sys
 from dataclasses import dataclass
 from typing import List, Optional, Sequence, Tuple
 
+from .. import compat
 from ..atomic_io import atomic_write_text
 from ..data.groups import parse_precedence
 from ..data.preprocess import grid_size_for
@@ -206,8 +207,11 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     done = 0
+    session = None
     try:
-        loading.resolve_device(args.device)
+        device = loading.resolve_device(args.device)
+        if getattr(args, "compat", False):
+            session = compat.enable(device)  # undone in the finally below
         categories = check_categories(args.category)
         precedence = parse_precedence(args.precedence)
         jobs = plan(args)
@@ -234,6 +238,9 @@ def run(args: argparse.Namespace) -> int:
     except INPUT_ERRORS as exc:
         _error(str(exc))
         return 2
+    finally:
+        if session is not None:
+            session.close()
     for cloud, message in failures:
         _error(message if cloud in message else f"{cloud}: {message}")
     if failures and len(todo) > 1:
@@ -268,6 +275,9 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="float32, bfloat16, float16 or auto (bfloat16 on CUDA, float32 on CPU)")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:INDEX or auto")
     p.add_argument("--no_cleanup", action="store_true", help="skip SpatialLM's cleanup of the cloud")
+    p.add_argument("--compat", action="store_true",
+                   help="opt-in fixes for SpatialLM's Sonata on CPU or without flash_attn (spatiallm_rgbb.compat): "
+                        "each applies only where needed and says so in one warning line")
     p.add_argument("--skip_existing", action="store_true",
                    help="skip scenes whose output layout exists (continue an interrupted run)")
     src = p.add_argument_group("semantic source (at most one; a folder of <cloud stem> files for a folder input)")
