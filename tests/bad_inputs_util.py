@@ -16,7 +16,8 @@ Command rows (``spatiallm-rgbb <argv>``)::
         in-process through ``spatiallm_rgbb.cli.main`` (or ``main``, any ``main(argv) -> int`` such as
         ``spatiallm_rgbb.synth.__main__.main``) (fast; SystemExit from argparse becomes the code; an
         exception escaping ``main`` is caught and its traceback put in ``stderr`` with code 1, so the row
-        fails clearly), or ``subprocess=True``: ``python -m spatiallm_rgbb <argv>`` in a fresh interpreter.
+        fails clearly), or ``subprocess=True``: the console entry point ``spatiallm_rgbb.cli:main`` in a fresh
+        interpreter (``main`` is ignored then).
     assert_command_error(argv, *names, subprocess=False, code=2, cwd=None, main=None) -> CommandResult
         asserts exit code ``code`` (2), exactly one stderr line containing ``error:``, every name in that
         line, and no ``Traceback`` in stdout or stderr.
@@ -66,7 +67,7 @@ def run_command(
         full_env.setdefault("OMP_NUM_THREADS", "1")
         full_env.update(env or {})
         proc = _subprocess.run(
-            [sys.executable, "-m", "spatiallm_rgbb", *argv],
+            [sys.executable, "-c", "import sys; from spatiallm_rgbb.cli import main; sys.exit(main())", *argv],
             capture_output=True, text=True, cwd=cwd, env=full_env, timeout=timeout,
         )
         return CommandResult(proc.returncode, proc.stdout, proc.stderr)

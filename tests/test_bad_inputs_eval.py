@@ -312,3 +312,10 @@ def test_layout_file_not_utf8_names_file(tmp_path):
     path = _bytes(tmp_path / "l.txt", b"wall_0=Wall(\xff)")
     err = assert_raises_naming(LayoutParseError, Layout.from_file, "l.txt", "UTF-8", args=(path,))
     assert isinstance(err, ValueError)
+
+
+
+@pytest.mark.slow  # a fresh interpreter imports torch and transformers (~13 s CPU)
+def test_real_process_missing_pred_dir_exit_2_one_line(ev):
+    """The same contract through a fresh interpreter running the console entry point (not only in-process)."""
+    assert_command_error(ev.eval_argv(**{"--pred_dir": str(ev.root / "nope")}), "pred_dir", "nope", subprocess=True)

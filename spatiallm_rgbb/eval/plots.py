@@ -1,4 +1,7 @@
-"""PNG plots (matplotlib, Agg backend): F1 vs IoU threshold, control-strength curve, top-down scene."""
+"""PNG plots (matplotlib, Agg backend): F1 vs IoU threshold, control-strength curve, top-down scene.
+
+Each PNG is written atomically (:mod:`spatiallm_rgbb.atomic_io`): a kill leaves the old file or the new one.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +10,18 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from ..atomic_io import atomic_file
 from ..layout.scene import Layout
 from .metrics import metric_key
+
+
+def _save(fig, path: str) -> None:
+    """``fig`` as a PNG at ``path``, atomically, then closed."""
+    try:
+        with atomic_file(path, "wb") as fh:
+            fig.savefig(fh, dpi=120, format="png")
+    finally:
+        _pyplot().close(fig)
 
 
 def _pyplot():
@@ -52,8 +65,7 @@ def plot_f1_vs_iou(result: dict, path: str, classes: Optional[Sequence[str]] = N
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2 if len(curves) > 8 else 1, loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -80,8 +92,7 @@ def plot_control_curve(control: dict, path: str, title: str = "Target-only contr
     ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=8, loc="lower right")
     ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -125,6 +136,5 @@ def plot_topdown(gt: Layout, pred: Layout, path: str, title: str = "") -> str:
         ax.legend(fontsize=7, loc="best")
     ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
     return path
