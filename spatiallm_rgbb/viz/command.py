@@ -25,7 +25,7 @@ from typing import Dict, Optional, Sequence
 import numpy as np
 
 from ..cliutils import require
-from ..data.oracle import DEFAULT_BOX_MARGIN
+from ..data.oracle import DEFAULT_BOX_MARGIN, oracle_labels
 from ..data.ply import read_point_cloud
 from ..data.preprocess import DEFAULT_NUM_BINS, grid_size_for
 from ..data.sources import SemanticSource, scene_groups
@@ -83,7 +83,14 @@ def visualize(args: argparse.Namespace) -> Dict[str, int]:
     pred = read_layout(args.pred) if args.pred else None
     cloud = read_point_cloud(args.point_cloud, label_property=args.label_property,
                              labels_path=args.labels if source.kind == "labels" else None)
-    groups, notes = scene_groups(cloud, source, grid_size_for(args.num_bins), precedence=args.precedence)
+    if source.kind == "layout":  # the oracle with this command's --box_margin
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = oracle_labels(cloud.points, gt, precedence=args.precedence, box_margin=args.box_margin,
+                                where=args.point_cloud)
+        groups, notes = res.groups, res.warnings
+    else:
+        groups, notes = scene_groups(cloud, source, grid_size_for(args.num_bins), precedence=args.precedence)
     for note in notes:
         print(f"warning: {note}", file=sys.stderr)
     keep = _subsample(len(cloud.points), args.max_points)
