@@ -191,7 +191,8 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     from spatiallm_rgbb.bench.run import run_bench
     from spatiallm_rgbb.cli import build_parser
 
-    args = build_parser().parse_args(["bench", "--quick", "--out", str(tmp_path / "x")])
+    argv = ["bench", "--quick", "--out", str(tmp_path / "x")]
+    args = build_parser(argv).parse_args(argv)
     assert args._run.__module__ == "spatiallm_rgbb.bench.command" and args.quick
 
     cfg = BenchConfig.quick(str(tmp_path / "bench"), n_scenes=6, split=(0.67, 0.0, 0.33), max_test_scenes=2,

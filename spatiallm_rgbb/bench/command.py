@@ -122,7 +122,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark (or rebuild its report); 0 when every task finished, 1 otherwise."""
-    from .run import rebuild_report, run_bench
+    from .run import rebuild_report, run_bench  # deferred: torch / transformers only when the command runs
 
     try:
         cfg = config_from_args(args)

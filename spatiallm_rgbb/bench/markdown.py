@@ -205,6 +205,8 @@ def render_markdown(bench: Mapping[str, Any], rows: Mapping[str, Mapping], check
                     plots: Mapping[str, Any], command: Optional[str] = None) -> str:
     """The whole ``results.md``."""
     lines = _header(bench, command) + gate_section(bench) + probe_section(bench)
+    if plots.get("probe"):
+        lines += [f"![mechanism probe]({plots['probe']})", ""]
     trained = [k for k in rows if not k.startswith("floor_")]
     if trained:
         lines += _tables(rows, plots)

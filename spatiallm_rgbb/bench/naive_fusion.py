@@ -20,14 +20,17 @@ host (``host.naive_fusion``, so the Trainer trains it) with two removable hooks 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import inspect
 import weakref
+from collections.abc import Mapping
 from typing import Any, Callable, Dict, List, Optional
 
 import torch
 from torch import nn
 
 from ..codes import NUM_CODE_CHANNELS, validate_codes
+from ..models.sonata_like import SonataLike
+from ..wrap import projector_in_features
 
 FUSION_ATTR = "naive_fusion"
 
@@ -36,9 +39,6 @@ def semantic_encoder_config(point_config: Mapping[str, Any], width_factor: float
     """Keyword arguments of the semantic encoder: the host encoder's structure (depths, strides, patches, heads,
     num_bins) with ``in_channels = 3`` and channel widths scaled by ``width_factor`` (at least 8 and a multiple of
     the stage's head count)."""
-    from ..models.sonata_like import SonataLike
-    import inspect
-
     defaults = {k: p.default for k, p in inspect.signature(SonataLike).parameters.items()}
     cfg = {k: v for k, v in dict(point_config).items() if k in defaults}
     channels = cfg.get("enc_channels", defaults["enc_channels"])
@@ -54,8 +54,6 @@ def semantic_encoder_config(point_config: Mapping[str, Any], width_factor: float
 
 def build_semantic_encoder(point_config: Mapping[str, Any], width_factor: float = 0.5) -> nn.Module:
     """A Sonata-like encoder over the 3 code channels (see :func:`semantic_encoder_config`)."""
-    from ..models.sonata_like import SonataLike
-
     return SonataLike(**semantic_encoder_config(point_config, width_factor))
 
 
@@ -189,8 +187,6 @@ def attach_naive_fusion(
     Returns:
         The attached :class:`NaiveFusion` (``.remove()`` takes it off).
     """
-    from ..wrap import projector_in_features
-
     point_config = dict(getattr(getattr(host, "config", None), "point_config", None) or {})
     if seed is not None:
         torch.manual_seed(int(seed))

@@ -88,3 +88,32 @@ def plot_control_curve(rows: Mapping[str, Mapping], path: Path,
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return str(path)
+
+
+def plot_probe(probe: Mapping, path: Path, targets: Sequence[str] = ("door", "window", "furniture")) -> Optional[str]:
+    """Probe AUC and AP per target (groups) and variant (bars, error bar = seed std)."""
+    per = (probe or {}).get("targets") or {}
+    variants = [v for v in ("frozen_raw", "frozen_rgbb", "frozen_random_code", "raw", "rgbb", "random_code", "rgbb_shift")
+                if any(v in per.get(t, {}) for t in targets)]
+    if not variants:
+        return None
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    width = 0.8 / len(variants)
+    for ax, key in zip(axes, ("auc", "ap")):
+        for i, v in enumerate(variants):
+            means = [(per.get(t, {}).get(v) or {}).get(f"{key}_mean") for t in targets]
+            errs = [(per.get(t, {}).get(v) or {}).get(f"{key}_std") or 0.0 for t in targets]
+            xs = [j + (i - (len(variants) - 1) / 2) * width for j in range(len(targets))]
+            ax.bar(xs, [math.nan if m is None else m for m in means], width, yerr=errs, capsize=2, label=v)
+        ax.set_xticks(range(len(targets)))
+        ax.set_xticklabels(targets)
+        ax.set_ylabel(f"token probe {key.upper()} (mean ± seed std)")
+        ax.set_ylim(0.5 if key == "auc" else 0.0, 1.0)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
+    fig.suptitle("Mechanism probe: which tokens hold door / window / furniture points", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)

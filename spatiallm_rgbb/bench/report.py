@@ -12,7 +12,7 @@ from typing import Any, Dict, Mapping, Optional
 
 from .io import write_json, write_text
 from .markdown import render_markdown
-from .plots import plot_control_curve, plot_metric_bars
+from .plots import plot_control_curve, plot_metric_bars, plot_probe
 from .stats import ALL_METRICS, aggregate, code_sensitivity, compare, honesty
 
 __all__ = ["aggregate", "code_sensitivity", "compare", "honesty", "write_report"]
@@ -32,7 +32,9 @@ def write_report(bench: Mapping[str, Any], out_dir, command: Optional[str] = Non
         if p:
             bars[m] = str(Path(p).relative_to(out))
     curve = plot_control_curve(rows, plots_dir / "control_strength.png")
-    plots = {"bars": bars, "control_curve": str(Path(curve).relative_to(out)) if curve else None}
+    probe_png = plot_probe(bench.get("probe") or {}, plots_dir / "probe.png")
+    plots = {"bars": bars, "control_curve": str(Path(curve).relative_to(out)) if curve else None,
+             "probe": str(Path(probe_png).relative_to(out)) if probe_png else None}
     if command is None:
         command = bench.get("command")
     md = render_markdown(bench, rows, checks, plots, command)

@@ -8,6 +8,7 @@ interrupted run continues where it stopped. Tasks run in spawned worker processe
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import time
 import traceback
 from dataclasses import dataclass
@@ -175,8 +176,6 @@ def run_workers(worker: Callable[[Any], Dict[str, Any]], payloads: Sequence[Any]
     """``worker`` on every payload, in order: in this process for one job or payload, else in ``jobs`` spawned
     processes (one payload each, so every task starts from a fresh interpreter)."""
     if jobs > 1 and len(payloads) > 1:
-        import multiprocessing as mp
-
         with mp.get_context("spawn").Pool(processes=min(jobs, len(payloads)), maxtasksperchild=1) as pool:
             return list(pool.imap(worker, payloads))
     return [worker(p) for p in payloads]
