@@ -85,7 +85,8 @@ def _version(name: str) -> str:
 def environment(spl) -> Dict[str, str]:
     env = {"python": platform.python_version(), "platform": platform.platform()}
     for name in ("torch", "transformers", "tokenizers", "safetensors", "numpy", "spconv", "cumm", "torch-scatter",
-                 "timm", "addict", "flash-attn", "huggingface-hub", "scipy", "spatiallm", "spatiallm-rgbb"):
+                 "timm", "addict", "flash-attn", "huggingface-hub", "scipy", "peft", "accelerate", "open3d",
+                 "spatiallm", "spatiallm-rgbb"):
         env[name] = _version(name)
     try:
         import torch_scatter

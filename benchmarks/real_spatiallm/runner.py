@@ -52,7 +52,8 @@ def _enable_compat(args, device: torch.device, flash: bool, notes: List[str]):
     skip = {n.strip() for n in args.compat_skip.split(",") if n.strip()}
     unknown = skip - {f.name for f in compat.FIXES}
     if unknown:
-        raise SystemExit(f"--compat-skip: unknown fix name(s) {sorted(unknown)}; known: {[f.name for f in compat.FIXES]}")
+        known = [f.name for f in compat.FIXES]
+        raise SystemExit(f"--compat-skip: unknown fix name(s) {sorted(unknown)}; known: {known}")
     names = [f.name for f in compat.FIXES if f.name not in skip and not (flash and f.name == "sonata_no_flash")]
     session = compat.enable(device, fixes=names)
     notes.extend(f"compat {n}: {m}" for n, m in zip(session.applied, session.messages))
@@ -123,7 +124,7 @@ def main(argv=None) -> int:
         try:
             ctx = Ctx(args, spl, host, pc, flash, device)
         except Exception as e:  # noqa: BLE001
-            hint = (" (on CPU this is spconv's CUDA-only fused bias: run without --no-compat)"
+            hint = (" (on CPU this is spconv's CUDA-only fused bias: keep spatiallm_rgbb.compat's spconv_cpu_bias on)"
                     if "act and bias" in str(e) else "")
             return _fail_early("reference forward of the unwrapped host", e, hint)
         print(f"== scenes: {ctx.numbers['scene_points']} points, scene A groups {ctx.numbers['scene_a_group_counts']}")
