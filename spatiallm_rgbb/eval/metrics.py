@@ -154,6 +154,9 @@ def run_evaluation(
     and line.
     """
     thresholds = check_thresholds(thresholds)
+    for name, value in (("scene_ids", scene_ids), ("box_classes", box_classes)):
+        if isinstance(value, (str, bytes)):
+            raise TypeError(f"{name} must be a list of names, got the single string {value!r}")
     check_folder(gt_dir, "gt_dir")
     check_folder(pred_dir, "pred_dir")
     scene_ids = list(scene_ids)
