@@ -153,7 +153,7 @@ def _read_or_error(data: bytes) -> None:
         with open(path, "wb") as fh:
             fh.write(data)
         try:
-            cloud = read_point_cloud(path)
+            cloud = read_point_cloud(path, nonfinite="error")
         except ValueError as exc:
             assert path in str(exc), str(exc)
             return
@@ -201,4 +201,4 @@ def test_nonfinite_coordinates_are_reported(ply_bytes, kind, tmp_path):
     path = tmp_path / "scan.ply"
     path.write_bytes(data)
     with pytest.raises(ValueError, match=r"scan\.ply: 1 of 8 points have NaN/inf coordinates \(first at row 3\)"):
-        read_point_cloud(path)
+        read_point_cloud(path, nonfinite="error")

@@ -50,6 +50,7 @@ class CloudData:
         labels: (N,) per-point labels (from a property or a ``.npy``), or None.
         properties: names of the per-point attributes the file has (open3d names: positions, colors, ...).
         path: the file read.
+        num_nonfinite: points of the file with a NaN / inf coordinate (kept or dropped, see ``nonfinite``).
     """
 
     points: np.ndarray
@@ -57,6 +58,7 @@ class CloudData:
     labels: Optional[np.ndarray] = None
     properties: Sequence[str] = field(default_factory=tuple)
     path: Optional[str] = None
+    num_nonfinite: int = 0
 
     @property
     def colors_or_black(self) -> np.ndarray:
@@ -251,7 +253,7 @@ def read_point_cloud(
     path: PathLike,
     label_property: Optional[str] = None,
     labels_path: Optional[PathLike] = None,
-    drop_nonfinite: bool = False,
+    nonfinite: str = "keep",
 ) -> CloudData:
     """Read a point cloud (PLY or any format open3d reads) with optional per-point labels.
 
@@ -259,13 +261,16 @@ def read_point_cloud(
         path: the cloud file.
         label_property: name of a per-point PLY property holding labels (e.g. ``"label"``).
         labels_path: a side ``.npy`` with (N,) labels (alternative to ``label_property``).
-        drop_nonfinite: drop the points with a NaN / inf coordinate (with their colours and labels;
-            a ``UserWarning`` gives the count) instead of raising.
+        nonfinite: what to do with points that have a NaN / inf coordinate (always counted in
+            ``CloudData.num_nonfinite``): ``"keep"`` (default; the caller decides, e.g.
+            :func:`~spatiallm_rgbb.data.preprocess.preprocess_point_cloud` raises naming them),
+            ``"error"`` (``ValueError`` naming the file, the count and the first row) or ``"drop"``
+            (dropped with their colours and labels, with a ``UserWarning`` giving the count).
 
     Raises:
         FileNotFoundError / ValueError, each naming the file: missing file, a folder, not a PLY / a
         malformed or truncated PLY, no points, points with NaN / inf coordinates (count and first
-        row; unless ``drop_nonfinite``), a missing property (the error lists the properties found),
+        row; with ``nonfinite="error"``), a missing property (the error lists the properties found),
         mismatched label count.
     """
     import open3d as o3d
@@ -285,17 +290,20 @@ def read_point_cloud(
     pts = pc.point["positions"].numpy().astype(np.float64)
     if declared is not None and pts.shape[0] != declared:
         raise ValueError(f"{path}: open3d read {pts.shape[0]} points, the header declares {declared}")
+    if nonfinite not in ("keep", "error", "drop"):
+        raise ValueError(f"nonfinite must be 'keep', 'error' or 'drop', got {nonfinite!r}")
     bad = ~np.isfinite(pts).all(axis=1)
+    num_nonfinite = int(bad.sum())
     keep = None
-    if bad.any():
-        if not drop_nonfinite:
-            raise ValueError(
-                f"{path}: {int(bad.sum())} of {len(pts)} points have NaN/inf coordinates (first at row "
-                f"{int(np.flatnonzero(bad)[0])}); clean the file or pass drop_nonfinite=True"
-            )
+    if num_nonfinite and nonfinite == "error":
+        raise ValueError(
+            f"{path}: {num_nonfinite} of {len(pts)} points have NaN/inf coordinates (first at row "
+            f"{int(np.flatnonzero(bad)[0])}); clean the file or drop them (nonfinite='drop')"
+        )
+    if num_nonfinite and nonfinite == "drop":
         if bad.all():
             raise ValueError(f"{path}: all {len(pts)} points have NaN/inf coordinates")
-        warnings.warn(f"{path}: dropped {int(bad.sum())} of {len(pts)} points with NaN/inf coordinates", UserWarning,
+        warnings.warn(f"{path}: dropped {num_nonfinite} of {len(pts)} points with NaN/inf coordinates", UserWarning,
                       stacklevel=2)
         keep = ~bad
         pts = pts[keep]
@@ -326,7 +334,7 @@ def read_point_cloud(
         labels = load_labels(labels_path, len(bad))
         if keep is not None:
             labels = labels[keep]
-    return CloudData(points=pts, colors=colors, labels=labels, properties=props, path=path)
+    return CloudData(points=pts, colors=colors, labels=labels, properties=props, path=path, num_nonfinite=num_nonfinite)
 
 
 def write_point_cloud(
