@@ -1,10 +1,22 @@
 """Backbone adapters (shipped as ``spatiallm_rgbb.adapters``) and their registry.
 
-Detection order is registration order: ``sonata``, ``utonia``, then the generic ``stem_path`` fallback.
+Detection order: by priority (``register_adapter(..., priority=)``), then registration: ``sonata``, ``utonia``,
+user adapters of the default priority, and the generic ``stem_path`` fallback always last.
 """
 
 from .base import BackboneAdapter, resolve_path
-from .registry import build_backbone, detect_adapter, get_adapter, register_adapter, registered_adapters
+from .registry import (
+    FALLBACK_PRIORITY,
+    REGISTRY,
+    AdapterLookupError,
+    AdapterRegistry,
+    build_backbone,
+    detect_adapter,
+    get_adapter,
+    register_adapter,
+    registered_adapters,
+    unregister_adapter,
+)
 from . import sonata as _sonata  # noqa: F401  (registers "sonata")
 from . import utonia as _utonia  # noqa: F401  (registers "utonia")
 from . import generic as _generic  # noqa: F401  (registers "stem_path", the fallback)
@@ -13,7 +25,11 @@ from .generic import StemPathAdapter
 from .utonia import UtoniaAdapter
 
 __all__ = [
+    "AdapterLookupError",
+    "AdapterRegistry",
     "BackboneAdapter",
+    "FALLBACK_PRIORITY",
+    "REGISTRY",
     "SonataAdapter",
     "StemPathAdapter",
     "UtoniaAdapter",
@@ -23,4 +39,5 @@ __all__ = [
     "register_adapter",
     "registered_adapters",
     "resolve_path",
+    "unregister_adapter",
 ]

@@ -10,10 +10,12 @@ the Sonata / Utonia (PTv3) family: input dict ``{coord, grid_coord, feat, batch[
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, List, Optional
+from typing import Any, List, Optional, Tuple
 
 import torch
 from torch import nn
+
+from ..hooks.runtime import ModelHook
 
 
 def resolve_path(root: nn.Module, path: str) -> nn.Module:
@@ -167,27 +169,27 @@ class BackboneAdapter:
             new["sparse_conv_feat"] = sparse.replace_feature(feats)
         return new
 
-    # ------------------------------------------------------------------------------------------ attach
-    def attach(self, backbone: nn.Module, runtime: Any) -> List[Any]:
-        """Register the read-only hooks this adapter needs; returns their handles.
+    # ------------------------------------------------------------------------------------------ hooks
+    def capture_hooks(self, backbone: nn.Module, state: Any) -> List[Tuple[nn.Module, ModelHook]]:
+        """The read-only hooks this adapter needs, as ``(module, hook)`` pairs for the plugin's
+        :class:`~spatiallm_rgbb.hooks.runtime.HookRuntime` to attach.
 
-        The default captures the ``batch`` of the final encoder stage's output into the runtime's current call
-        frame, so tensor-returning encoders (Sonata) still tell which scene each token belongs to.
+        The default captures the ``batch`` of the final encoder stage's output into the current call frame, so
+        tensor-returning encoders (Sonata) still tell which scene each token belongs to.
         """
         stage = self.final_stage(backbone)
         if stage is None:
             return []
-        return [stage.register_forward_hook(StageBatchCapture(runtime))]
+        return [(stage, StageBatchCapture(state))]
 
 
-class StageBatchCapture:
-    """Forward hook on the final encoder stage: record its output's ``batch`` (a hook object, so deep copies of
-    the model capture into their own runtime)."""
+class StageBatchCapture(ModelHook):
+    """Post hook on the final encoder stage: record its output's ``batch`` into the current call frame."""
 
-    def __init__(self, runtime: Any):
-        self.runtime = runtime
+    def __init__(self, state: Any):
+        self.state = state
 
-    def __call__(self, module: nn.Module, args: Any, output: Any):
+    def post_forward(self, module: nn.Module, args: Any, output: Any) -> None:
         if isinstance(output, Mapping) and output.get("batch") is not None:
-            self.runtime.capture_stage_batch(output["batch"])
+            self.state.capture_stage_batch(output["batch"])
         return None

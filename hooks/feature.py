@@ -1,47 +1,64 @@
 """The feature hook: the RGBB code enters the encoder's stem as 3 extra zero-initialised input columns.
 
-Two small hook objects work together:
+Two small hook objects (attached by :class:`~spatiallm_rgbb.hooks.runtime.HookRuntime`):
 
-- :class:`CodeInputHook`, a forward pre-hook on the backbone, takes the 3 trailing code columns off ``feat``
-  (``feat`` of the base width means all black; base + 3 carries the code; any other width raises), validates the
-  code and pushes a call frame;
-- :class:`StemCodeHook`, a forward hook on the stem Linear, adds ``code @ W_code^T`` to the stem's output,
-  exactly what a stem Linear with 3 more input columns would compute. ``W_code`` (stem width x 3) is the
-  plugin's own parameter (``rgbb.code_stem.weight``), so the host's weights keep their keys and shapes.
+- :class:`BackboneCallHook` on the point backbone. ``pre_forward`` takes the 3 trailing code columns off
+  ``feat`` (``feat`` of the base width means all black; base + 3 carries the code; any other width raises),
+  validates the code and pushes the call frame; ``post_forward`` pops it and, for a top-level call with the shift
+  on, hands the output to the :class:`~spatiallm_rgbb.hooks.shift.SemanticShiftStage`. The frame is pushed and
+  popped here only.
+- :class:`StemCodeHook` on the stem Linear adds ``code @ W_code^T`` to the stem's output
+  (:func:`spatiallm_rgbb.method.code_stem_term`). ``W_code`` (stem width x 3) is the plugin's own parameter
+  (``rgbb.code_stem.weight``), so the host's weights keep their keys and shapes.
 """
 
 from __future__ import annotations
 
-from typing import Any, Tuple
+from typing import Any, Optional, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ..codes import NUM_CODE_CHANNELS, codes_are_valid, validate_codes
-from .state import CallFrame, RGBBRuntime
+from ..method import code_stem_term
+from .runtime import ModelHook
+from .state import CallFrame, CallState
+
+__all__ = ["BackboneCallHook", "StemCodeHook"]
 
 
-class CodeInputHook:
-    """Forward pre-hook on the point backbone (see the module docstring)."""
+class BackboneCallHook(ModelHook):
+    """Pre and post hook on the point backbone (see the module docstring).
 
-    def __init__(self, adapter, runtime: RGBBRuntime, base_in_channels: int, plugin: nn.Module):
-        self.adapter = adapter
-        self.runtime = runtime
+    Args:
+        backbone_adapter: the :class:`~spatiallm_rgbb.adapters.BackboneAdapter` of the encoder.
+        state: the plugin's call state.
+        base_in_channels: the stem's input width without the code.
+        plugin: the plugin module (brought back to float32 before each call).
+        shift_stage: the semantic shift stage, or None with ``use_shift=False``.
+    """
+
+    prepend = True  # post_forward sees the encoder's own output type
+
+    def __init__(self, backbone_adapter: Any, state: CallState, base_in_channels: int, plugin: nn.Module,
+                 shift_stage: Optional[Any] = None):
+        self.backbone_adapter = backbone_adapter
+        self.state = state
         self.base_in_channels = int(base_in_channels)
         self.plugin = plugin
+        self.shift_stage = shift_stage
 
-    def __call__(self, module: nn.Module, args: Tuple[Any, ...]):
+    def pre_forward(self, module: nn.Module, args: Tuple[Any, ...]) -> Optional[Tuple[Any, ...]]:
         if not args or not hasattr(args[0], "keys") or "feat" not in args[0]:
             raise TypeError(
                 "the RGBB feature hook expects the backbone to be called with an input dict holding 'feat' "
                 f"(SpatialLM's {{coord, grid_coord, feat, batch}}), got {type(args[0]).__name__ if args else 'no argument'}"
             )
-        runtime = self.runtime
-        inner = runtime.filtered_depth > 0
+        state = self.state
+        inner = state.filtered_depth > 0
         if not inner:
-            runtime.frames.clear()  # a top-level call: drop frames an interrupted call left behind
-        runtime.calls["filtered" if inner else "backbone"] += 1
+            state.frames.clear()  # a top-level call: drop frames an interrupted call left behind
+        state.calls["filtered" if inner else "backbone"] += 1
         data = args[0]
         feat = data["feat"]
         base = self.base_in_channels
@@ -52,26 +69,37 @@ class CodeInputHook:
             codes = feat[:, base:].float()
             if not inner and not codes_are_valid(codes):  # filtered passes re-use the validated code
                 validate_codes(codes, where="point_clouds code columns (the last 3 feat columns)")
-            new_args = (self.adapter.with_feat(data, feat[:, :base]),) + tuple(args[1:])
+            new_args = (self.backbone_adapter.with_feat(data, feat[:, :base]),) + tuple(args[1:])
         else:
             raise ValueError(
                 f"point backbone feat has {width} channels; expected {base} (raw attributes, all black) or "
                 f"{base + NUM_CODE_CHANNELS} (raw attributes + RGBB code)"
             )
         self.plugin.ensure_float32()
-        runtime.frames.append(CallFrame(data=data, codes=codes, scene=self.adapter.scene_index(data), inner=inner))
+        state.push(CallFrame(data=data, codes=codes, scene=self.backbone_adapter.scene_index(data), inner=inner))
         return new_args
 
+    def post_forward(self, module: nn.Module, args: Tuple[Any, ...], output: Any) -> Any:
+        frame = self.state.pop()
+        if frame is None:
+            return None
+        if frame.inner:
+            self.state.inner_stage_batch = frame.stage_batch  # read by the shift stage after the call returns
+            return None  # a class-filtered pass: tokens stay as the encoder made them
+        if self.shift_stage is None:
+            return None
+        return self.shift_stage(module, frame, output)
 
-class StemCodeHook:
-    """Forward hook on the stem Linear: ``out + code @ W_code^T`` (see the module docstring)."""
 
-    def __init__(self, runtime: RGBBRuntime, plugin: nn.Module):
-        self.runtime = runtime
+class StemCodeHook(ModelHook):
+    """Post hook on the stem Linear: ``out + code @ W_code^T`` (see the module docstring)."""
+
+    def __init__(self, state: CallState, plugin: nn.Module):
+        self.state = state
         self.plugin = plugin
 
-    def __call__(self, module: nn.Module, args: Tuple[Any, ...], output: torch.Tensor):
-        frame = self.runtime.top()
+    def post_forward(self, module: nn.Module, args: Tuple[Any, ...], output: torch.Tensor) -> Optional[torch.Tensor]:
+        frame = self.state.top()
         if frame is None:
             return None  # the stem was called outside a backbone call: nothing to add
         if output.shape[0] != frame.num_points:
@@ -79,6 +107,5 @@ class StemCodeHook:
                 f"the stem received {output.shape[0]} rows but the backbone call has {frame.num_points} points; "
                 "the RGBB feature hook needs the stem to see every input point once"
             )
-        weight = self.plugin.code_stem.weight
         codes = frame.codes if frame.codes is not None else output.new_zeros(output.shape[0], NUM_CODE_CHANNELS)
-        return output + F.linear(codes.to(device=output.device, dtype=output.dtype), weight.to(output.dtype))
+        return output + code_stem_term(codes, self.plugin.code_stem.weight, output)

@@ -1,10 +1,11 @@
-"""The shift hook: the routed semantic shift between the encoder and the projector.
+"""The shift stage: the routed semantic shift between the encoder and the projector (plumbing only).
 
-A forward hook on the backbone (registered first, so it sees the encoder's own output type). For each scene of
-the call it runs the class-filtered passes through the same backbone on the same raw+RGBB input restricted to
-the group's points (never on zero points), mean-pools their tokens into prototypes, and replaces the scene's
-tokens by ``h + alpha * sum_k w_k delta_k``. The filtered passes re-enter the backbone: the input and stem hooks
-run for them as usual, this hook leaves their outputs untouched.
+Called by :meth:`~spatiallm_rgbb.hooks.feature.BackboneCallHook.post_forward` for a top-level backbone call (it
+sees the encoder's own output type). For each scene of the call it runs the class-filtered passes through the
+same backbone on the same raw+RGBB input restricted to the group's points (never on zero points), mean-pools
+their tokens into prototypes and replaces the scene's tokens by ``h + alpha * sum_k w_k delta_k``, with the math
+from :mod:`spatiallm_rgbb.method` and ``alpha`` read live from the config. The filtered passes re-enter the
+backbone: the backbone and stem hooks run for them as usual, their outputs are left untouched.
 
 How the filtered passes run (``RGBBConfig.prototype_passes``):
 
@@ -27,27 +28,31 @@ from typing import Any, List, Tuple
 import torch
 from torch import nn
 
-from ..shift import NUM_GROUPS, SemanticShift
-from .state import RGBBRuntime, SceneStats
+from ..method import NUM_GROUPS, SceneStats, SemanticShift, budget_mask, mean_pool
+from .state import CallFrame, CallState
+
+__all__ = ["SemanticShiftStage"]
 
 
-class SemanticShiftHook:
-    """Forward hook on the point backbone (see the module docstring)."""
+class SemanticShiftStage:
+    """The shift of one wrapped model (see the module docstring).
 
-    def __init__(self, adapter, runtime: RGBBRuntime, shift: SemanticShift, config):
-        self.adapter = adapter
-        self.runtime = runtime
+    Args:
+        backbone_adapter: the encoder's :class:`~spatiallm_rgbb.adapters.BackboneAdapter`.
+        state: the plugin's call state (the per-scene statistics go there for the loss hook).
+        shift: the plugin's :class:`~spatiallm_rgbb.method.SemanticShift`.
+        config: the plugin's :class:`~spatiallm_rgbb.RGBBConfig` (alpha and the prototype options read live).
+    """
+
+    def __init__(self, backbone_adapter, state: CallState, shift: SemanticShift, config):
+        self.adapter = backbone_adapter
+        self.runtime = state
         self.shift = shift
         self.config = config
 
-    def __call__(self, module: nn.Module, args: Tuple[Any, ...], output: Any):
+    def __call__(self, module: nn.Module, frame: CallFrame, output: Any) -> Any:
+        """The backbone output of a top-level call with every scene's tokens shifted."""
         runtime = self.runtime
-        frame = runtime.frames.pop() if runtime.frames else None
-        if frame is None:
-            return None
-        if frame.inner:
-            runtime.inner_stage_batch = frame.stage_batch  # read by _filtered_tokens after the call returns
-            return None  # a class-filtered pass: tokens stay as the encoder made them
         adapter = self.adapter
         tokens = adapter.token_features(output)
         scene_ids = torch.unique(frame.scene).tolist()
@@ -64,7 +69,8 @@ class SemanticShiftHook:
         shifted = tokens
         for i, scene in enumerate(scene_ids):
             token_mask = token_scene == scene
-            result = self.shift(tokens[token_mask] if len(scene_ids) > 1 else tokens, prototypes[i], counts[i] > 0)
+            result = self.shift(tokens[token_mask] if len(scene_ids) > 1 else tokens, prototypes[i], counts[i] > 0,
+                                alpha=self.config.alpha)
             runtime.scene_stats.append(
                 SceneStats(counts=counts[i].to(torch.float32), weights=result.weights, ratio_logits=result.ratio_logits)
             )
@@ -76,7 +82,7 @@ class SemanticShiftHook:
 
     # ----------------------------------------------------------------------------------------- prototypes
     def prototypes(
-        self, module: nn.Module, frame, scene_ids: List[int], tokens: torch.Tensor
+        self, module: nn.Module, frame: CallFrame, scene_ids: List[int], tokens: torch.Tensor
     ) -> Tuple[torch.Tensor, torch.Tensor]:
         """(S, 3, C) mean-pooled filtered-pass tokens and (S, 3) long point counts for the call's S scenes.
 
@@ -105,17 +111,7 @@ class SemanticShiftHook:
 
     def _budget(self, mask: torch.Tensor) -> torch.Tensor:
         """Approximate mode: keep at most ``prototype_point_budget`` points of the subset (seeded choice)."""
-        budget = self.config.prototype_point_budget
-        if budget is None:
-            return mask
-        index = mask.nonzero(as_tuple=True)[0]
-        if index.numel() <= budget:
-            return mask
-        g = torch.Generator().manual_seed(int(self.config.prototype_seed) + int(index.numel()))
-        keep = index[torch.randperm(index.numel(), generator=g)[:budget].to(index.device)]
-        out = torch.zeros_like(mask)
-        out[keep] = True
-        return out
+        return budget_mask(mask, self.config.prototype_point_budget, self.config.prototype_seed)
 
     def _grad_context(self, module: nn.Module):
         mode = self.config.prototype_grad
@@ -152,6 +148,4 @@ class SemanticShiftHook:
                 "batched class-filtered passes need the encoder to tell which subset each token belongs to; "
                 "set RGBBConfig(prototype_passes='separate') for this encoder"
             )
-        sums = feats.new_zeros(len(masks), feats.shape[-1]).index_add(0, which, feats)
-        sizes = torch.bincount(which, minlength=len(masks)).clamp_min(1).to(feats.dtype)
-        return sums / sizes[:, None]
+        return mean_pool(feats, which, len(masks))

@@ -1,9 +1,10 @@
-"""Per-call state shared by the hooks of one wrapped model.
+"""Per-call state shared by the hooks of one wrapped model (never saved).
 
-A backbone call pushes a :class:`CallFrame` (its input and code) in the input pre-hook; the stem hook reads the
-top frame; the shift hook pops it. Class-filtered passes re-enter the backbone and push their own frames, marked
-``inner``; the shift hook leaves inner outputs unchanged (it must not recurse into itself). A top-level call clears
-any frames an interrupted call left behind.
+A backbone call pushes a :class:`CallFrame` (its input and code) in
+:meth:`~spatiallm_rgbb.hooks.feature.BackboneCallHook.pre_forward`; the stem hook reads the top frame; the same
+hook object's ``post_forward`` pops it: push and pop live in one place. Class-filtered passes re-enter the
+backbone and push their own frames, marked ``inner``; their outputs are left untouched (the shift must not recurse
+into itself). A top-level call clears any frames an interrupted call left behind.
 """
 
 from __future__ import annotations
@@ -15,6 +16,10 @@ from typing import Any, Deque, Dict, Iterator, List, Mapping, Optional
 
 import torch
 
+from ..method import SceneStats
+
+__all__ = ["CallFrame", "CallState", "RGBBRuntime", "SceneStats"]
+
 
 @dataclass
 class CallFrame:
@@ -24,7 +29,7 @@ class CallFrame:
         data: the call's original input dict (``feat`` still holding the code columns, if any).
         codes: (n, 3) float32 code of each input point, or None for an all-black call (no code columns).
         scene: (n,) long scene index of each input point.
-        inner: whether this is a class-filtered pass issued by the shift hook.
+        inner: whether this is a class-filtered pass issued by the shift stage.
         stage_batch: (n_tokens,) scene index of the final stage's tokens, captured during the call.
     """
 
@@ -40,23 +45,17 @@ class CallFrame:
 
 
 @dataclass
-class SceneStats:
-    """What the loss hook needs from one scene of the last host forward.
+class CallState:
+    """Mutable state of one wrapped model (``plugin.runtime``; see the module docstring).
 
     Attributes:
-        counts: (3,) float point counts of (furniture, wall, opening).
-        weights: (n_tokens, 3) router weights.
-        ratio_logits: (3,) auxiliary head logits.
+        frames: the stack of open backbone calls.
+        filtered_depth: > 0 while the shift stage runs class-filtered passes.
+        scene_stats: per-scene statistics of the current host forward (read by the loss hook).
+        last_terms: the loss terms of the last training forward (``spatiallm_rgbb.last_loss_terms``).
+        calls: counters of host forwards, top-level backbone calls and filtered passes.
+        inner_stage_batch: the final stage's ``batch`` of the last filtered pass.
     """
-
-    counts: torch.Tensor
-    weights: torch.Tensor
-    ratio_logits: torch.Tensor
-
-
-@dataclass
-class RGBBRuntime:
-    """Mutable state of one wrapped model (never saved; see the module docstring)."""
 
     frames: List[CallFrame] = field(default_factory=list)
     filtered_depth: int = 0
@@ -74,6 +73,12 @@ class RGBBRuntime:
         finally:
             self.filtered_depth -= 1
 
+    def push(self, frame: CallFrame) -> None:
+        self.frames.append(frame)
+
+    def pop(self) -> Optional[CallFrame]:
+        return self.frames.pop() if self.frames else None
+
     def top(self) -> Optional[CallFrame]:
         return self.frames[-1] if self.frames else None
 
@@ -81,3 +86,12 @@ class RGBBRuntime:
         frame = self.top()
         if frame is not None:
             frame.stage_batch = batch
+
+    def reset(self) -> None:
+        """Forget every open frame and per-scene statistic (``unwrap`` calls it)."""
+        self.frames.clear()
+        self.scene_stats.clear()
+        self.inner_stage_batch = None
+
+
+RGBBRuntime = CallState  # the name before the hook runtime existed

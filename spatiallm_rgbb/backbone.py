@@ -1,7 +1,11 @@
 """``swap_backbone``: install another registered point encoder on a host.
 
 The host keeps receiving a token tensor: when the new encoder returns a point structure (Utonia / PTv3 with
-``enc_mode=True``), a small :class:`TokenTensorOutput` hook on it returns the structure's ``feat``. When the token
+``enc_mode=True``), a small :class:`TokenTensorOutput` hook on it returns the structure's ``feat``. That hook
+belongs to the swap, not to ``wrap``: it is attached through a :class:`~spatiallm_rgbb.hooks.runtime.HookRuntime`
+kept on the installed encoder (``encoder._rgbb_swap_hooks``) and detached when that encoder is swapped out again
+(the encoder ``swap_backbone`` returns carries no hook of the plugin's); ``unwrap`` leaves it, since the host needs
+it to read tokens from the swapped encoder. When the token
 width changes, the projector's input Linear is rebuilt (newly initialised, with a warning). A wrapped host is
 re-wrapped with the same config; plugin weights whose shapes still fit are kept, the others are re-initialised
 (with a warning).
@@ -18,18 +22,19 @@ from torch import nn
 
 from .adapters import build_backbone, get_adapter
 from .config import RGBBConfig
+from .hooks.runtime import HookRuntime, ModelHook
 from .module import PLUGIN_ATTR
 from .plugin_state import load_plugin_state
 from .containers import find_wrapped_host, is_wrapped
 from .wrap import attach, projector_in_features, unwrap
 
-TOKEN_HOOK_ATTR = "_rgbb_token_tensor_hook"
+SWAP_HOOKS_ATTR = "_rgbb_swap_hooks"
 
 
-class TokenTensorOutput:
-    """Forward hook turning a point-structure output into its ``feat`` tensor (tensor outputs pass through)."""
+class TokenTensorOutput(ModelHook):
+    """Post hook turning a point-structure output into its ``feat`` tensor (tensor outputs pass through)."""
 
-    def __call__(self, module: nn.Module, args: Any, output: Any):
+    def post_forward(self, module: nn.Module, args: Any, output: Any) -> Any:
         if isinstance(output, torch.Tensor):
             return None
         if isinstance(output, Mapping) and "feat" in output:
@@ -92,7 +97,7 @@ def swap_backbone(
     Returns:
         The encoder that was installed before.
     """
-    adapter = get_adapter(name)
+    backbone_adapter = get_adapter(name)
     wrapped = is_wrapped(model)
     model = find_wrapped_host(model) if wrapped else model
     plugin_config = getattr(model, PLUGIN_ATTR).config if wrapped else (config or RGBBConfig())
@@ -104,19 +109,23 @@ def swap_backbone(
         raise ValueError(f"build keywords {sorted(build_kwargs)} were given together with module=; pass one or the other")
     device = next(old.parameters()).device if any(True for _ in old.parameters()) else torch.device("cpu")
     module = module.to(device=device, dtype=torch.float32)
-    adapter.stem(module)  # fails early with the path it looked for
+    backbone_adapter.stem(module)  # fails early with the path it looked for
 
     saved_state = None
     if wrapped:
         saved_state = {k: v.detach().clone() for k, v in getattr(model, PLUGIN_ATTR).state_dict().items()}
         unwrap(model)
 
-    if getattr(module, TOKEN_HOOK_ATTR, None) is None:
-        setattr(module, TOKEN_HOOK_ATTR, module.register_forward_hook(TokenTensorOutput()))
+    if module is not old:
+        _detach_swap_hooks(old)  # the encoder handed back carries no hook of ours
+    if getattr(module, SWAP_HOOKS_ATTR, None) is None:
+        swap_hooks = HookRuntime()
+        swap_hooks.add(module, TokenTensorOutput())
+        object.__setattr__(module, SWAP_HOOKS_ATTR, swap_hooks)  # a plain attribute, not a submodule
     setattr(model, backbone_attr, module)
 
     projector = getattr(model, projector_attr)
-    new_width = _token_width(module, adapter, device)
+    new_width = _token_width(module, backbone_adapter, device)
     old_width = projector_in_features(projector)
     if new_width != old_width:
         warnings.warn(
@@ -137,9 +146,8 @@ def swap_backbone(
     return old
 
 
-def remove_token_tensor_hook(module: nn.Module) -> None:
-    """Undo the :class:`TokenTensorOutput` hook ``swap_backbone`` put on ``module`` (if any)."""
-    handle = getattr(module, TOKEN_HOOK_ATTR, None)
-    if handle is not None:
-        handle.remove()
-        delattr(module, TOKEN_HOOK_ATTR)
+def _detach_swap_hooks(module: nn.Module) -> None:
+    """Undo the hooks an earlier ``swap_backbone`` put on ``module`` (if any)."""
+    swap_hooks = module.__dict__.pop(SWAP_HOOKS_ATTR, None)
+    if swap_hooks is not None:
+        swap_hooks.remove_all()

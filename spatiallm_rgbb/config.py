@@ -20,7 +20,12 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Any, Dict, Literal, Mapping, Optional, Tuple
 
-__all__ = ["FORMAT1_REQUIRED_FIELDS", "LEGACY_FIELDS", "RGBBConfig", "check_field", "field_help"]
+__all__ = ["ConfigTypeError", "FORMAT1_REQUIRED_FIELDS", "LEGACY_FIELDS", "RGBBConfig", "check_field", "field_help"]
+
+
+class ConfigTypeError(TypeError, ValueError):
+    """A config value of the wrong type (``use_shift="no"``, ``alpha="0.1"``): a ``TypeError`` that is also a
+    ``ValueError``, so code catching either for a bad config sees it."""
 
 PrototypePasses = Literal["auto", "batched", "separate"]
 PrototypeGrad = Literal["auto", "always", "never"]
@@ -66,7 +71,7 @@ def _number(name: str, value: Any, integral: bool) -> Any:
     kind = numbers.Integral if integral else numbers.Real
     if isinstance(value, bool) or not isinstance(value, kind):
         what = "an integer" if integral else "a number"
-        raise TypeError(f"RGBBConfig.{name} must be {what}, got {type(value).__name__} {value!r}")
+        raise ConfigTypeError(f"RGBBConfig.{name} must be {what}, got {type(value).__name__} {value!r}")
     out = int(value) if integral else float(value)
     if not integral and not math.isfinite(out):
         raise ValueError(f"RGBBConfig.{name} must be finite, got {out!r}")
@@ -86,7 +91,7 @@ def check_field(name: str, value: Any) -> Any:
     """Validate one field; returns the value normalised (ints stay ints, numbers given for floats become float).
 
     Raises:
-        TypeError: wrong type (e.g. ``use_shift="no"``, ``alpha="0.1"``, ``prototype_point_budget=2.5``).
+        ConfigTypeError: (a TypeError and a ValueError) wrong type (e.g. ``use_shift="no"``, ``alpha="0.1"``, ``prototype_point_budget=2.5``).
         ValueError: out of range, not finite, or not one of a ``Literal``'s choices; unknown field name.
     """
     if name not in _SPECS:
@@ -94,14 +99,14 @@ def check_field(name: str, value: Any) -> Any:
     kind, extra = _SPECS[name]
     if kind == "bool":
         if not isinstance(value, bool):
-            raise TypeError(f"RGBBConfig.{name} must be True or False, got {type(value).__name__} {value!r}")
+            raise ConfigTypeError(f"RGBBConfig.{name} must be True or False, got {type(value).__name__} {value!r}")
         return value
     if kind in ("str", "optional_str", "literal"):
         if value is None and kind == "optional_str":
             return None
         if not isinstance(value, str) or not value:
             expected = "a non-empty string or None" if kind == "optional_str" else "a non-empty string"
-            raise TypeError(f"RGBBConfig.{name} must be {expected}, got {type(value).__name__} {value!r}")
+            raise ConfigTypeError(f"RGBBConfig.{name} must be {expected}, got {type(value).__name__} {value!r}")
         if kind == "literal" and value not in extra:
             raise ValueError(f"RGBBConfig.{name} must be one of {list(extra)}, got {value!r}")
         return value

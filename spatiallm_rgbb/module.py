@@ -7,15 +7,16 @@ Parameter names (``rgbb.code_stem.weight``, ``rgbb.shift.deltas.*``, ``rgbb.shif
 
 from __future__ import annotations
 
-from typing import Any, List, Optional
+from typing import Optional
 
 import torch
 from torch import nn
 
 from .codes import NUM_CODE_CHANNELS
 from .config import RGBBConfig
-from .shift import SemanticShift
-from .hooks.state import RGBBRuntime
+from .hooks.runtime import HookRuntime
+from .hooks.state import CallState
+from .method import SemanticShift
 
 PLUGIN_ATTR = "rgbb"
 FORBIDDEN_SUBSTRINGS = ("model", "point_backbone", "lm_head")
@@ -29,7 +30,11 @@ class RGBBAdapterModule(nn.Module):
         stem_width: output width of the backbone's stem Linear (Sonata: ``enc_channels[0]``).
         token_width: width C of the encoder tokens the projector takes.
         base_in_channels: the stem's input width without the code (SpatialLM: 6 = xyz + rgb).
-        adapter_name: the registered backbone adapter in use.
+        adapter_name: the registered backbone adapter in use (also ``backbone_adapter_name``).
+
+    Attributes:
+        runtime: the per-call :class:`~spatiallm_rgbb.hooks.state.CallState` (frames, statistics, counters).
+        hooks: the :class:`~spatiallm_rgbb.hooks.runtime.HookRuntime` that owns every hook ``wrap`` attached.
     """
 
     def __init__(self, config: RGBBConfig, stem_width: int, token_width: int, base_in_channels: int, adapter_name: str):
@@ -52,8 +57,13 @@ class RGBBAdapterModule(nn.Module):
             if config.use_shift
             else None
         )
-        self.runtime = RGBBRuntime()
-        self.handles: List[Any] = []
+        self.runtime = CallState()
+        self.hooks = HookRuntime()
+
+    @property
+    def backbone_adapter_name(self) -> str:
+        """The registered backbone adapter in use (``adapter_name``: the backbone adapter, not this module)."""
+        return self.adapter_name
 
     def set_trainable(self, enabled: bool = True) -> None:
         """``requires_grad = enabled`` on every plugin parameter, except the stem's code columns when the config

@@ -1,16 +1,21 @@
 """The single entry point: ``wrap`` a loaded SpatialLM-style host in place, ``unwrap`` it back.
 
-``wrap`` registers the plugin module as ``host.rgbb`` and attaches, symmetrically removable:
+``wrap`` registers the plugin module as ``host.rgbb`` and, through the plugin's one
+:class:`~spatiallm_rgbb.hooks.runtime.HookRuntime` (``plugin.hooks``), attaches:
 
-1. :class:`~spatiallm_rgbb.hooks.feature.CodeInputHook` - forward pre-hook on the backbone;
-2. :class:`~spatiallm_rgbb.hooks.feature.StemCodeHook` - forward hook on the backbone's stem Linear;
-3. :class:`~spatiallm_rgbb.hooks.shift.SemanticShiftHook` - forward hook on the backbone (first in line);
-4. the adapter's read-only capture hook on the final encoder stage;
-5. :class:`~spatiallm_rgbb.hooks.loss.RegularizerLossHook` - wraps the host's ``forward`` (accelerate-style,
-   restored on removal), since libraries such as peft < 0.14 call ``model.forward`` directly.
+1. :class:`~spatiallm_rgbb.hooks.feature.BackboneCallHook` on the backbone: code columns off ``feat``, the call
+   frame pushed before and popped after the call, the :class:`~spatiallm_rgbb.hooks.shift.SemanticShiftStage`
+   run on the output (first in line among the backbone's forward hooks);
+2. :class:`~spatiallm_rgbb.hooks.feature.StemCodeHook` on the backbone's stem Linear;
+3. the backbone adapter's read-only capture hooks (e.g. on the final encoder stage);
+4. :class:`~spatiallm_rgbb.hooks.loss.RegularizerLossHook`, which wraps the host's ``forward`` (accelerate-style,
+   signature kept, restored on removal), since libraries such as peft < 0.14 call ``model.forward`` directly.
 
-Nothing of the host is replaced or resized: ``unwrap`` removes every hook and the ``rgbb`` module and leaves the
-state dict exactly as it was.
+Nothing of the host is replaced or resized: ``unwrap`` detaches every hook (``plugin.hooks.remove_all()``) and
+removes the ``rgbb`` module, leaving the state dict exactly as it was.
+
+Two kinds of "adapter" meet here: the *backbone adapter* (``spatiallm_rgbb.adapters``, structural knowledge of
+an encoder family) and the saved *RGBB adapter* (``wrap(model, adapter=folder)``, this plugin's weights).
 """
 
 from __future__ import annotations
@@ -25,9 +30,9 @@ from .adapter_io import read_adapter
 from .adapters import detect_adapter, get_adapter
 from .config import RGBBConfig
 from .containers import find_wrapped_host, is_wrapped
-from .hooks.feature import CodeInputHook, StemCodeHook
+from .hooks.feature import BackboneCallHook, StemCodeHook
 from .hooks.loss import RegularizerLossHook
-from .hooks.shift import SemanticShiftHook
+from .hooks.shift import SemanticShiftStage
 from .module import FORBIDDEN_SUBSTRINGS, PLUGIN_ATTR, RGBBAdapterModule
 
 
@@ -66,27 +71,35 @@ def wrap(
     Args:
         model: a SpatialLM-style causal LM with a point encoder and a projector (see ``RGBBConfig``).
         config: the adapter configuration (default ``RGBBConfig()``); not allowed together with ``adapter``.
-        adapter: a directory written by :func:`spatiallm_rgbb.save_adapter` to restore (config and weights).
+        adapter: the saved RGBB adapter to restore (config and weights): a folder written by
+            :func:`spatiallm_rgbb.save_adapter`, or a Hub id ``"org/name"`` (``huggingface_hub.snapshot_download``;
+            offline, the local HF cache serves).
 
     Raises:
-        ValueError: the model is already wrapped, or the saved adapter does not fit this host.
+        TypeError: ``model`` is not an ``nn.Module`` or ``config`` not an :class:`RGBBConfig`.
+        ValueError: the model is already wrapped, or the saved adapter is malformed or does not fit this host.
+        FileNotFoundError: no such adapter folder (or Hub repository).
     """
     if is_wrapped(model):
         raise ValueError(
             f"{type(model).__name__} is already wrapped with spatiallm_rgbb; call spatiallm_rgbb.unwrap(model) first"
         )
-    saved = None
+    if not isinstance(model, nn.Module):
+        raise TypeError(f"wrap expects a torch.nn.Module (a loaded host), got {type(model).__name__}")
+    if config is not None and not isinstance(config, RGBBConfig):
+        raise TypeError(f"config must be a spatiallm_rgbb.RGBBConfig, got {type(config).__name__}")
+    rgbb_adapter = None
     if adapter is not None:
         if config is not None:
             raise ValueError("pass either config= or adapter= (the saved adapter carries its own config), not both")
-        saved = read_adapter(adapter)
-        config = saved.config
+        rgbb_adapter = read_adapter(adapter)
+        config = rgbb_adapter.config
     config = config or RGBBConfig()
 
     plugin = attach(model, config)
-    if saved is not None:
+    if rgbb_adapter is not None:
         try:
-            saved.load_into(model, plugin)
+            rgbb_adapter.load_into(model, plugin)
         except Exception:
             unwrap(model)
             raise
@@ -97,8 +110,11 @@ def attach(model: nn.Module, config: RGBBConfig) -> RGBBAdapterModule:
     """Build the plugin module for ``model`` and register it with its hooks (the body of :func:`wrap`)."""
     backbone = _host_part(model, config.backbone_attr, "point encoder")
     projector = _host_part(model, config.projector_attr, "projector")
-    adapter = detect_adapter(backbone) if config.backbone_adapter == "auto" else get_adapter(config.backbone_adapter)
-    stem = adapter.stem(backbone, config.stem_path)
+    if config.backbone_adapter == "auto":
+        backbone_adapter = detect_adapter(backbone)
+    else:
+        backbone_adapter = get_adapter(config.backbone_adapter)
+    stem = backbone_adapter.stem(backbone, config.stem_path)
     token_width = projector_in_features(projector)
 
     plugin = RGBBAdapterModule(
@@ -106,7 +122,7 @@ def attach(model: nn.Module, config: RGBBConfig) -> RGBBAdapterModule:
         stem_width=stem.out_features,
         token_width=token_width,
         base_in_channels=stem.in_features,
-        adapter_name=adapter.name,
+        adapter_name=backbone_adapter.name,
     ).to(device=stem.weight.device, dtype=torch.float32)
     plugin.set_trainable(True)  # every plugin parameter, the code columns unless config.train_code_stem is False
     for name, _ in plugin.named_parameters(prefix=PLUGIN_ATTR):
@@ -115,30 +131,14 @@ def attach(model: nn.Module, config: RGBBConfig) -> RGBBAdapterModule:
             raise AssertionError(f"plugin parameter {name!r} contains {bad}, which host freezing recipes match")
     model.add_module(PLUGIN_ATTR, plugin)
 
-    runtime = plugin.runtime
-    handles = plugin.handles
-    handles.append(backbone.register_forward_pre_hook(CodeInputHook(adapter, runtime, stem.in_features, plugin)))
-    handles.append(stem.register_forward_hook(StemCodeHook(runtime, plugin)))
-    if plugin.shift is not None:
-        handles.append(backbone.register_forward_hook(SemanticShiftHook(adapter, runtime, plugin.shift, config), prepend=True))
-    else:
-        handles.append(backbone.register_forward_hook(_FramePopHook(runtime), prepend=True))
-    handles.extend(adapter.attach(backbone, runtime))
-    loss_hook = RegularizerLossHook(runtime, config, model)
-    handles.append(loss_hook.attach(model))
+    state, hooks = plugin.runtime, plugin.hooks
+    stage = SemanticShiftStage(backbone_adapter, state, plugin.shift, config) if plugin.shift is not None else None
+    hooks.add(backbone, BackboneCallHook(backbone_adapter, state, stem.in_features, plugin, stage))
+    hooks.add(stem, StemCodeHook(state, plugin))
+    for module, hook in backbone_adapter.capture_hooks(backbone, state):
+        hooks.add(module, hook)
+    hooks.wrap_forward(model, RegularizerLossHook(state, config, model, stem.in_features))
     return plugin
-
-
-class _FramePopHook:
-    """With the shift off, only pop the call frame the input hook pushed."""
-
-    def __init__(self, runtime):
-        self.runtime = runtime
-
-    def __call__(self, module, args, output):
-        if self.runtime.frames:
-            self.runtime.frames.pop()
-        return None
 
 
 def unwrap(model: nn.Module) -> nn.Module:
@@ -147,11 +147,8 @@ def unwrap(model: nn.Module) -> nn.Module:
         raise ValueError(f"{type(model).__name__} is not wrapped with spatiallm_rgbb")
     host = find_wrapped_host(model)
     plugin: RGBBAdapterModule = getattr(host, PLUGIN_ATTR)
-    for handle in reversed(plugin.handles):
-        handle.remove()
-    plugin.handles.clear()
-    plugin.runtime.frames.clear()
-    plugin.runtime.scene_stats.clear()
+    plugin.hooks.remove_all()
+    plugin.runtime.reset()
     delattr(host, PLUGIN_ATTR)
     return model
 

@@ -6,11 +6,13 @@ import json
 
 import pytest
 import torch
+from torch import nn
 from safetensors.torch import load_file
 
 import spatiallm_rgbb as rgbb
 from spatiallm_rgbb.codes import append_groups
 from spatiallm_rgbb.models.reference import build_reference_host
+from spatiallm_rgbb.models.sonata_like import sonata_like_tiny
 
 
 def _perturb(model):
@@ -76,3 +78,159 @@ def test_missing_or_mixed_arguments_are_reported(tmp_path, host):
         rgbb.RGBBConfig.from_dict({"alpha": 0.1, "nonsense": 1})
     with pytest.raises(ValueError, match="alpha must be >= 0"):
         rgbb.RGBBConfig(alpha=-1)
+
+
+# ------------------------------------------------------------------------------------------------ crash safety
+_SAVE_LOOP = r"""
+import sys, torch
+from torch import nn
+import spatiallm_rgbb as rgbb
+from spatiallm_rgbb.models.sonata_like import sonata_like_tiny
+
+torch.set_num_threads(1)
+host = nn.Module()
+host.point_backbone = sonata_like_tiny()
+host.point_proj = nn.Linear(64, 8)
+rgbb.wrap(host)
+plugin = rgbb.get_plugin(host)
+i = 0
+while True:
+    i += 1
+    with torch.no_grad():
+        for p in plugin.parameters():
+            p.fill_(float(i))
+    plugin.config.alpha = i * 1e-3  # the config and the weights of one save agree
+    rgbb.save_adapter(host, sys.argv[1])
+    if i == 1:
+        print("ready", flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_a_killed_save_leaves_exactly_the_old_or_the_new_adapter(tmp_path):
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    folder = tmp_path / "adapter"
+    rng = random.Random(0)
+    seen = set()
+    for attempt in range(3):
+        proc = subprocess.Popen([sys.executable, "-c", _SAVE_LOOP, str(folder)], stdout=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout.readline().strip() == "ready"
+            time.sleep(rng.uniform(0.02, 0.6))
+        finally:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+        saved = rgbb.read_adapter(folder)  # loads: a complete adapter
+        values = {float(v.unique()[0]) for v in saved.tensors.values()}
+        assert all(v.unique().numel() == 1 for v in saved.tensors.values()) and len(values) == 1  # one save's weights
+        version = values.pop()
+        assert saved.config.alpha == pytest.approx(version * 1e-3, abs=1e-12)  # ... with that save's config
+        seen.add(version)
+    assert seen  # every attempt loaded a complete adapter
+
+
+# ------------------------------------------------------------------------------------------------ model card, Hub
+def test_model_card_names_widths_config_and_how_to_load(tmp_path, host):
+    rgbb.wrap(host, rgbb.RGBBConfig(alpha=0.25))
+    out = rgbb.save_adapter(host, tmp_path / "a")
+    card = (out / "README.md").read_text()
+    assert "token width 64" in card and "`alpha` | `0.25`" in card and 'adapter="path/to/this/folder"' in card
+    (out / "README.md").write_text("my own notes\n")  # a card the user wrote is kept on the next save
+    rgbb.save_adapter(host, out)
+    assert (out / "README.md").read_text() == "my own notes\n"
+
+
+_HUB_LOAD = r"""
+import sys, torch
+from torch import nn
+import spatiallm_rgbb as rgbb
+from spatiallm_rgbb.models.sonata_like import sonata_like_tiny
+
+host = nn.Module()
+host.point_backbone = sonata_like_tiny()
+host.point_proj = nn.Linear(64, 8)
+rgbb.wrap(host, adapter=sys.argv[1])
+print(float(rgbb.get_plugin(host).code_stem.weight.sum()), rgbb.get_plugin(host).config.alpha)
+rgbb.unwrap(host)
+try:
+    rgbb.wrap(host, adapter=sys.argv[2])
+except FileNotFoundError as err:
+    print("missing:", err)
+"""
+
+
+@pytest.mark.slow
+def test_wrap_resolves_a_hub_id_from_the_local_cache_offline(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    host = nn.Module()
+    host.point_backbone = sonata_like_tiny()
+    host.point_proj = nn.Linear(64, 8)
+    rgbb.wrap(host, rgbb.RGBBConfig(alpha=0.375))
+    with torch.no_grad():
+        rgbb.get_plugin(host).code_stem.weight.fill_(0.5)
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    repo = tmp_path / "hub" / "models--my-org--rgbb-demo"
+    rgbb.save_adapter(host, repo / "snapshots" / commit)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    env = dict(os.environ, HF_HUB_CACHE=str(tmp_path / "hub"), HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1")
+    done = subprocess.run([sys.executable, "-c", _HUB_LOAD, "my-org/rgbb-demo", "my-org/not-cached"], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    first, second = done.stdout.splitlines()
+    total, alpha = first.split()
+    assert float(total) == pytest.approx(0.5 * 3 * rgbb.get_plugin(host).stem_width) and float(alpha) == 0.375
+    assert second.startswith("missing:") and "my-org/not-cached" in second and "HF cache" in second
+
+
+# ------------------------------------------------------------------------------------------------ property test
+def test_the_adapter_json_reader_raises_only_documented_errors(tmp_path):
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    host = nn.Module()
+    host.point_backbone = sonata_like_tiny()
+    host.point_proj = nn.Linear(64, 8)
+    rgbb.wrap(host)
+    folder = rgbb.save_adapter(host, tmp_path / "a")
+    valid = json.loads((folder / "rgbb_config.json").read_text())
+    scalars = st.none() | st.booleans() | st.integers(-10, 10**6) | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=8)
+    values = st.recursive(scalars, lambda kids: st.lists(kids, max_size=3) | st.dictionaries(st.text(max_size=6), kids, max_size=3), max_leaves=6)
+    keys = sorted(valid) + sorted("rgbb_config." + k for k in valid["rgbb_config"])
+
+    def mutate(meta, key, value, drop):
+        meta = json.loads(json.dumps(meta))
+        target, name = (meta["rgbb_config"], key.split(".", 1)[1]) if key.startswith("rgbb_config.") else (meta, key)
+        if drop:
+            target.pop(name, None)
+        else:
+            target[name] = value
+        return json.dumps(meta).encode()
+
+    documents = (
+        st.tuples(st.sampled_from(keys), values, st.booleans()).map(lambda t: mutate(valid, *t))
+        | values.map(lambda v: json.dumps(v).encode())
+        | st.binary(max_size=64)
+    )
+
+    @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(documents)
+    def check(document):
+        (folder / "rgbb_config.json").write_bytes(document)
+        try:
+            saved = rgbb.read_adapter(folder)
+        except ValueError as err:
+            assert "rgbb_config.json" in str(err)
+            return
+        assert isinstance(saved.config, rgbb.RGBBConfig)  # whatever loads is a valid, checked config
+        rgbb.RGBBConfig(**saved.config.to_dict())
+
+    check()

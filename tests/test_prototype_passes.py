@@ -35,9 +35,9 @@ def _prototypes(host, rows, **cfg):
     captured = {}
     original = plugin.shift.forward
 
-    def spy(tokens, prototypes, present):
+    def spy(tokens, prototypes, present, **kwargs):
         captured["p"] = prototypes.detach().clone()
-        return original(tokens, prototypes, present)
+        return original(tokens, prototypes, present, **kwargs)
 
     plugin.shift.forward = spy
     plugin.runtime.calls.update(filtered=0)

@@ -10,13 +10,15 @@ from torch import nn
 
 import spatiallm_rgbb as rgbb
 from spatiallm_rgbb.adapters import (
+    FALLBACK_PRIORITY,
+    AdapterLookupError,
     BackboneAdapter,
     detect_adapter,
     get_adapter,
     register_adapter,
     registered_adapters,
+    unregister_adapter,
 )
-from spatiallm_rgbb.adapters import registry as registry_module
 from spatiallm_rgbb.codes import append_groups
 from spatiallm_rgbb.models.sonata_like import sonata_like_tiny
 from spatiallm_rgbb.models.utonia_like import utonia_like_tiny
@@ -29,38 +31,45 @@ def test_detection_by_structure():
 
 
 def test_unknown_structure_lists_registered_adapters_and_how_to_register():
-    with pytest.raises(TypeError) as err:
+    with pytest.raises(AdapterLookupError) as err:
         detect_adapter(nn.Linear(3, 3))
     text = str(err.value)
     for name in registered_adapters():
         assert name in text
-    assert "@register_adapter" in text
+    assert "@spatiallm_rgbb.adapters.register_adapter" in text and "\\n" not in text and not text.startswith("'")
     with pytest.raises(KeyError, match="registered: \\['sonata', 'utonia'"):
         get_adapter("nope")
+    with pytest.raises(ValueError, match="no backbone adapter named 'nope'"):  # one type: a KeyError and a ValueError
+        get_adapter("nope")
+    assert registered_adapters()[-1] == "stem_path"  # the generic fallback is asked last
 
 
-def test_a_custom_adapter_registers_with_the_decorator_and_is_detected():
-    class OddEncoder(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.inp = nn.Linear(6, 8)
+class OddEncoder(nn.Module):
+    """An encoder with the default PTv3 stem path but no family name: the generic fallback would take it."""
 
-        def forward(self, data):
-            return self.inp(data["feat"])
+    def __init__(self):
+        super().__init__()
+        self.embedding = nn.Module()
+        self.embedding.stem = nn.Module()
+        self.embedding.stem.linear = nn.Linear(6, 8)
 
+    def forward(self, data):
+        return self.embedding.stem.linear(data["feat"])
+
+
+def test_a_custom_adapter_registers_with_the_decorator_and_is_detected_before_the_fallback():
+    assert detect_adapter(OddEncoder()).name == "stem_path"  # before registration: the fallback
     try:
 
         @register_adapter("odd")
         class OddAdapter(BackboneAdapter):
-            stem_path = "inp"
-
             @classmethod
             def matches(cls, backbone):
                 return isinstance(backbone, OddEncoder)
 
-        # registered after the built-ins: detected only when they decline
-        assert "odd" in registered_adapters()
-        with pytest.raises(KeyError, match="already registered"):
+        assert registered_adapters().index("odd") < registered_adapters().index("stem_path")
+        assert isinstance(detect_adapter(OddEncoder()), OddAdapter)  # detection really picks it
+        with pytest.raises(ValueError, match="already registered"):
             register_adapter("odd")(OddAdapter)
 
         class Host(nn.Module):
@@ -70,14 +79,38 @@ def test_a_custom_adapter_registers_with_the_decorator_and_is_detected():
                 self.point_proj = nn.Linear(8, 4)
 
         host = Host()
-        rgbb.wrap(host, rgbb.RGBBConfig(backbone_adapter="odd"))
+        rgbb.wrap(host)  # "auto": detected by structure
+        assert rgbb.get_plugin(host).adapter_name == "odd"
         s = make_scene(50)
         rows = append_groups(s["rows"], s["groups"])
         out = host.point_backbone({"feat": rows[:, 3:], "batch": torch.zeros(50, dtype=torch.long)})
         assert out.shape == (50, 8)
         rgbb.unwrap(host)
     finally:
-        registry_module._ADAPTERS.pop("odd", None)
+        unregister_adapter("odd")
+    assert "odd" not in registered_adapters()
+    with pytest.raises(AdapterLookupError, match="to unregister"):
+        unregister_adapter("odd")
+
+
+def test_registration_checks_the_class_and_priorities_order_detection():
+    with pytest.raises(TypeError, match="subclass of spatiallm_rgbb.adapters.BackboneAdapter"):
+        register_adapter("not_an_adapter")(dict)
+    with pytest.raises(TypeError, match="priority must be an int"):
+        register_adapter("bad_priority", priority="high")(type("A", (BackboneAdapter,), {}))
+    assert "not_an_adapter" not in registered_adapters() and "bad_priority" not in registered_adapters()
+    try:
+        @register_adapter("first", priority=10)
+        class First(BackboneAdapter):
+            @classmethod
+            def matches(cls, backbone):
+                return cls.has_stem(backbone)
+
+        assert registered_adapters()[0] == "first"
+        assert detect_adapter(sonata_like_tiny()).name == "first"  # priority 10 beats the built-ins (0)
+    finally:
+        unregister_adapter("first")
+    assert detect_adapter(sonata_like_tiny()).name == "sonata" and FALLBACK_PRIORITY < 0
 
 
 def test_host_attribute_names_are_configurable():
@@ -123,3 +156,22 @@ def test_swap_with_another_width_rebuilds_the_projector_input_and_warns(host, pr
     rows = append_groups(scene["rows"], scene["groups"])[None]
     with torch.no_grad():
         assert torch.isfinite(host(**prompt, point_clouds=rows).logits).all()
+
+
+def test_swap_output_hook_lives_with_the_installed_encoder_and_leaves_with_it(host, prompt, scene):
+    rgbb.wrap(host)
+    original = host.point_backbone
+    first = utonia_like_tiny()
+    rgbb.swap_backbone(host, "utonia", module=first)
+    assert len(first._forward_hooks) == 2  # the plugin's backbone hook and the swap's token-tensor hook
+    second = utonia_like_tiny()
+    returned = rgbb.swap_backbone(host, "utonia", module=second)
+    assert returned is first and len(first._forward_hooks) == 0 and not hasattr(first, "_rgbb_swap_hooks")
+    returned = rgbb.swap_backbone(host, "sonata", module=original)
+    assert returned is second and len(second._forward_hooks) == 0
+    rows = append_groups(scene["rows"], scene["groups"])[None]
+    with torch.no_grad():
+        assert torch.isfinite(host(**prompt, point_clouds=rows).logits).all()
+    rgbb.unwrap(host)
+    # installed by a swap, the original encoder carries the swap's (pass-through) hook, which unwrap leaves
+    assert [type(h.__self__).__name__ for h in original._forward_hooks.values()] == ["TokenTensorOutput"]

@@ -9,7 +9,7 @@ import torch
 
 import spatiallm_rgbb as rgbb
 from spatiallm_rgbb.codes import append_groups
-from spatiallm_rgbb.shift import SemanticShift, channel_blocks
+from spatiallm_rgbb.method import SemanticShift, channel_blocks
 from scenes import make_scene
 
 
@@ -141,3 +141,22 @@ def test_multi_scene_backbone_call_gives_per_scene_prototypes():
     feats, batch = both["feat"], both["batch"]
     torch.testing.assert_close(feats[batch == 0], alone_a, atol=1e-5, rtol=0)
     torch.testing.assert_close(feats[batch == 1], alone_b, atol=1e-5, rtol=0)
+
+
+def test_alpha_is_read_live_and_frozen_fields_are_documented(host, prompt, scene):
+    cfg = rgbb.RGBBConfig(alpha=0.1)
+    rgbb.wrap(host, cfg)
+    seen = []
+    host.point_proj.register_forward_hook(lambda m, a, o: seen.append(a[0].detach().clone()))
+    rows = append_groups(scene["rows"], scene["groups"])[None]
+    for alpha in (0.0, 0.1, 0.3):
+        cfg.alpha = alpha  # the config the plugin holds: changed after wrap
+        with torch.no_grad():
+            host(**prompt, point_clouds=rows)
+    base, small, large = seen
+    assert (small - base).abs().max() > 1e-5
+    torch.testing.assert_close(large - base, 3.0 * (small - base), atol=1e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="alpha must be finite"):
+        cfg.alpha = float("inf")  # assignments are validated like the constructor
+    reads = {name: read for name, (_, read) in rgbb.config.field_help().items()}
+    assert reads["alpha"] == "live" and reads["use_shift"] == "wrap" and set(reads.values()) <= {"live", "wrap", "set_trainable"}
