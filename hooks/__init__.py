@@ -1,1 +1,1 @@
-"""Hook objects (shipped as ``spatiallm_rgbb.hooks``)."""
+"""Hook objects and the one runtime that attaches them (shipped as ``spatiallm_rgbb.hooks``): ``runtime`` (the protocol and ``HookRuntime``), ``state`` (call frames), ``feature``, ``shift``, ``loss``."""
