@@ -76,7 +76,6 @@ def _cut(fs: Files, fraction: float) -> str:
 
 
 def _read(path, **kw):
-    kw.setdefault("nonfinite", "error")
     return read_point_cloud(path, **kw)
 
 
@@ -135,7 +134,7 @@ PLY = {
     "labels_object_pickle": (ValueError, lambda fs: load_labels(fs.npy("o.npy", np.array([{}, 1], dtype=object))),
                              ["o.npy", "could not read labels"]),
     "drop_nonfinite_all_nan": (ValueError, lambda fs: _read(fs.body_lines(lambda ls: [
-        ls.__setitem__(i, b"nan nan nan 0 0 0 0") for i in range(N)]), nonfinite="drop"), ["m.ply", "all 6"]),
+        ls.__setitem__(i, b"nan nan nan 0 0 0 0") for i in range(N)]), drop_nonfinite=True), ["m.ply", "all 6"]),
     "write_nonfinite_points": (ValueError, lambda fs: write_point_cloud(fs.root / "w.ply", np.full((2, 3), np.nan)),
                                ["non-finite"]),
     "write_wrong_shape": (ValueError, lambda fs: write_point_cloud(fs.root / "w.ply", np.zeros((4, 2))), ["(N, 3)"]),
@@ -157,8 +156,8 @@ def test_ply_bad_input(fs, case):
     assert_raises_naming(exc_type, call, *names, args=(fs,))
 
 
-def test_ply_nonfinite_kept_by_default_and_counted_then_refused_by_preprocess(fs):
-    cloud = read_point_cloud(fs.body_lines(lambda ls: ls.__setitem__(2, b"nan 0 0 0 0 0 3")))
+def test_ply_nonfinite_kept_on_request_and_counted_then_refused_by_preprocess(fs):
+    cloud = read_point_cloud(fs.body_lines(lambda ls: ls.__setitem__(2, b"nan 0 0 0 0 0 3")), nonfinite="keep")
     assert cloud.num_nonfinite == 1 and np.isnan(cloud.points[2, 0])
     with pytest.raises(ValueError, match=r"scan\.ply: 1 of 6 points have non-finite coordinates \(first at row 2\)"):
         preprocess_point_cloud(cloud.points, where="scan.ply")

@@ -69,7 +69,7 @@ class SceneRecord:
         if points is None:
             if self.pcd_path is None:
                 raise ValueError(f"{where}: neither points nor pcd_path given")
-            cloud = read_point_cloud(self.pcd_path, nonfinite="error")
+            cloud = read_point_cloud(self.pcd_path)
             points, colors = cloud.points, cloud.colors
         points = _array(points, where, "points", (None, 3))
         if colors is not None:

@@ -253,7 +253,8 @@ def read_point_cloud(
     path: PathLike,
     label_property: Optional[str] = None,
     labels_path: Optional[PathLike] = None,
-    nonfinite: str = "keep",
+    drop_nonfinite: bool = False,
+    nonfinite: Optional[str] = None,
 ) -> CloudData:
     """Read a point cloud (PLY or any format open3d reads) with optional per-point labels.
 
@@ -261,16 +262,17 @@ def read_point_cloud(
         path: the cloud file.
         label_property: name of a per-point PLY property holding labels (e.g. ``"label"``).
         labels_path: a side ``.npy`` with (N,) labels (alternative to ``label_property``).
+        drop_nonfinite: drop the points with a NaN / inf coordinate (with their colours and labels; a
+            ``UserWarning`` gives the count) instead of raising; same as ``nonfinite="drop"``.
         nonfinite: what to do with points that have a NaN / inf coordinate (always counted in
-            ``CloudData.num_nonfinite``): ``"keep"`` (default; the caller decides, e.g.
-            :func:`~spatiallm_rgbb.data.preprocess.preprocess_point_cloud` raises naming them),
-            ``"error"`` (``ValueError`` naming the file, the count and the first row) or ``"drop"``
-            (dropped with their colours and labels, with a ``UserWarning`` giving the count).
+            ``CloudData.num_nonfinite``): ``"error"`` (the default: ``ValueError`` naming the file, the
+            count and the first row), ``"drop"`` (see ``drop_nonfinite``) or ``"keep"`` (returned as they
+            are, for a caller with its own policy).
 
     Raises:
         FileNotFoundError / ValueError, each naming the file: missing file, a folder, not a PLY / a
         malformed or truncated PLY, no points, points with NaN / inf coordinates (count and first
-        row; with ``nonfinite="error"``), a missing property (the error lists the properties found),
+        row; unless dropped or kept on request), a missing property (the error lists the properties found),
         mismatched label count.
     """
     import open3d as o3d
@@ -290,6 +292,8 @@ def read_point_cloud(
     pts = pc.point["positions"].numpy().astype(np.float64)
     if declared is not None and pts.shape[0] != declared:
         raise ValueError(f"{path}: open3d read {pts.shape[0]} points, the header declares {declared}")
+    if nonfinite is None:
+        nonfinite = "drop" if drop_nonfinite else "error"
     if nonfinite not in ("keep", "error", "drop"):
         raise ValueError(f"nonfinite must be 'keep', 'error' or 'drop', got {nonfinite!r}")
     bad = ~np.isfinite(pts).all(axis=1)
@@ -298,7 +302,7 @@ def read_point_cloud(
     if num_nonfinite and nonfinite == "error":
         raise ValueError(
             f"{path}: {num_nonfinite} of {len(pts)} points have NaN/inf coordinates (first at row "
-            f"{int(np.flatnonzero(bad)[0])}); clean the file or drop them (nonfinite='drop')"
+            f"{int(np.flatnonzero(bad)[0])}); clean the file or pass drop_nonfinite=True"
         )
     if num_nonfinite and nonfinite == "drop":
         if bad.all():
