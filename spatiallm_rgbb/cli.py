@@ -5,7 +5,8 @@ Each command lives in the module that does its job and exposes ``register(subpar
 module (no torch), ``spatiallm-rgbb infer ...`` imports only infer's. Every subcommand gets the shared conventions
 of :mod:`spatiallm_rgbb.cliutils` (snake_case flags with hidden kebab-case aliases, defaults in the help).
 
-Errors: the project's clear errors on bad input (ValueError, TypeError, OSError such as FileNotFoundError, a
+Warnings raised while a command runs are printed as one line ``warning: <message>`` through ``tqdm.write`` (they
+never break a progress bar). Errors: the project's clear errors on bad input (ValueError, TypeError, OSError such as FileNotFoundError, a
 missing optional dependency) end the command with exit code 2 and one line ``spatiallm-rgbb <command>: error:
 <message>`` on stderr, no traceback; anything else with exit code 1, one line and a hint to rerun with
 ``--debug`` (or ``SPATIALLM_RGBB_DEBUG=1``) for the traceback; Ctrl-C with exit code 130.
@@ -21,7 +22,7 @@ from dataclasses import dataclass
 from typing import List, Optional, Sequence
 
 from . import __version__
-from .cliutils import HelpFormatter, apply_conventions, missing_dependency_message
+from .cliutils import HelpFormatter, apply_conventions, missing_dependency_message, warnings_as_lines
 
 DEBUG_ENV = "SPATIALLM_RGBB_DEBUG"
 #: exceptions that mean "bad input" (exit code 2, the message is the whole story)
@@ -148,7 +149,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         if getattr(args, "_run", None) is None:
             parser.print_help(sys.stderr)
             return 2
-        return int(args._run(args) or 0)
+        with warnings_as_lines():
+            return int(args._run(args) or 0)
     except KeyboardInterrupt:
         print(f"{prog}: error: interrupted", file=sys.stderr)
         return 130

@@ -16,10 +16,13 @@ on every subcommand) does the rest.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import re
+import sys
+import warnings
 from types import ModuleType
-from typing import Dict, List, Optional
+from typing import Dict, Iterator, List, Optional
 
 __all__ = [
     "EXTRAS",
@@ -29,6 +32,7 @@ __all__ = [
     "convention_problems",
     "require",
     "strip_markup",
+    "warnings_as_lines",
 ]
 
 #: Optional dependency (import name) -> the extra of ``spatiallm-rgbb`` that installs it.
@@ -171,3 +175,29 @@ def convention_problems(parser: argparse.ArgumentParser, where: str = "") -> Lis
     for sub in _subparsers(parser):
         problems.extend(convention_problems(sub))
     return problems
+
+
+def write_line(text: str) -> None:
+    """One line to stderr without breaking a running tqdm progress bar (``tqdm.write`` when tqdm is there)."""
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency; stay usable without it
+        print(text, file=sys.stderr)
+        return
+    tqdm.write(text, file=sys.stderr)
+
+
+@contextlib.contextmanager
+def warnings_as_lines(prefix: str = "warning: ") -> Iterator[None]:
+    """Within the block, every Python warning is shown as one line ``warning: <message>`` on stderr through
+    :func:`write_line` (so it never breaks a progress bar), instead of the file:line + source-line format."""
+    previous = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        write_line(prefix + " ".join(str(message).split()))
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous

@@ -168,3 +168,26 @@ def test_quickstart_trains_generates_reloads_and_cleans_up(capsys):
     from pathlib import Path
 
     assert not Path(result["adapter_dir"]).parent.exists()  # the temporary folder is gone
+
+
+def test_warnings_are_one_line_and_keep_a_progress_bar_intact(monkeypatch, capsys):
+    mod = type(sys)("rgbb_warn_cmd")
+
+    def register(subparsers):
+        return subparsers.add_parser("warn", help="warn inside a progress bar")
+
+    def run(args):
+        from tqdm import tqdm
+
+        for i in tqdm(range(3), file=sys.stderr):
+            warnings.warn(f"scene {i}: something\nto note", UserWarning)
+        return 0
+
+    mod.register, mod.run = register, run
+    monkeypatch.setitem(sys.modules, "rgbb_warn_cmd", mod)
+    monkeypatch.setattr(cli, "COMMANDS", (cli.Command("warn", "rgbb_warn_cmd", "warn"),))
+    assert cli.main(["warn"]) == 0
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.replace("\r", "\n").splitlines() if "warning:" in ln]
+    assert lines == [f"warning: scene {i}: something to note" for i in range(3)], err
+    assert "UserWarning" not in err and ".py:" not in err
