@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import io
 import os
-import re
 import sys
 import tempfile
 import warnings
@@ -147,20 +146,15 @@ def layout_notes(layout: Layout, where: str) -> List[str]:
 
 def _read(pcd: str, label_property: Optional[str], labels: Optional[str], drop_nonfinite: bool):
     """(points, colours, labels, points in the file, rows dropped for non-finite coordinates)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the drop is reported in the summary
         try:
             cloud = read_point_cloud(pcd, label_property=label_property, labels_path=labels,
-                                     drop_nonfinite=drop_nonfinite)
+                                     nonfinite="drop" if drop_nonfinite else "error")
         except ValueError as exc:
-            raise ValueError(str(exc).replace("pass drop_nonfinite=True", "pass --drop_nonfinite")) from None
-    n_bad = 0
-    for w in caught:
-        m = re.search(r"dropped (\d+) of (\d+) points", str(w.message))
-        if m:
-            n_bad = int(m.group(1))
-        else:
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+            raise ValueError(str(exc).replace("drop them (nonfinite='drop')", "pass --drop_nonfinite to drop them")
+                             ) from None
+    n_bad = int(cloud.num_nonfinite)
     pts = cloud.points
     return pts, cloud.colors_or_black, cloud.labels, pts.shape[0] + n_bad, n_bad
 

@@ -82,7 +82,8 @@ def visualize(args: argparse.Namespace) -> Dict[str, int]:
     gt = read_layout(args.layout) if args.layout else None
     pred = read_layout(args.pred) if args.pred else None
     cloud = read_point_cloud(args.point_cloud, label_property=args.label_property,
-                             labels_path=args.labels if source.kind == "labels" else None)
+                             labels_path=args.labels if source.kind == "labels" else None,
+                             nonfinite="drop")  # for viewing, NaN / inf rows are dropped with a warning line
     if source.kind == "layout":  # the oracle with this command's --box_margin
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
