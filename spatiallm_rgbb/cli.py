@@ -101,8 +101,8 @@ def build_parser(argv: Optional[Sequence[str]] = None, commands: Optional[Sequen
                  load_all: bool = False) -> argparse.ArgumentParser:
     """The ``spatiallm-rgbb`` parser.
 
-    Only the command named in ``argv`` (or every command with ``load_all``) has its module imported and its
-    full parser registered; the others are listed with their one-line help.
+    Only the command named in ``argv`` (or every command with ``load_all``, or when ``argv`` is None) has its module
+    imported and its full parser registered; the others are listed with their one-line help.
     """
     parser = argparse.ArgumentParser(
         prog="spatiallm-rgbb",
@@ -115,6 +115,7 @@ def build_parser(argv: Optional[Sequence[str]] = None, commands: Optional[Sequen
     parser.add_argument("--debug", action="store_true", help="on an unexpected error, show its traceback")
     subparsers = parser.add_subparsers(dest="command", metavar="<command>")
     commands = COMMANDS if commands is None else commands
+    load_all = load_all or argv is None
     chosen = _selected(argv or [], commands)
     for cmd in commands:
         if load_all or cmd is chosen:
