@@ -148,7 +148,8 @@ def test_a_semantic_source_needs_an_adapter(files, capsys):
 def test_the_console_script_has_the_infer_command(files):
     from spatiallm_rgbb.cli import build_parser
 
-    args = build_parser().parse_args(["infer", "-p", "a.ply", "-o", "b.txt", "-m", "m", "--seed", "3"])
+    argv = ["infer", "-p", "a.ply", "-o", "b.txt", "-m", "m", "--seed", "3"]
+    args = build_parser(argv).parse_args(argv)
     assert args._run is infer.run and args.seed == 3 and args.top_k == 10 and args.temperature == 0.6
 
 
