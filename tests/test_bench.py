@@ -191,7 +191,8 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     from spatiallm_rgbb.bench.run import run_bench
     from spatiallm_rgbb.cli import build_parser
 
-    args = build_parser().parse_args(["bench", "--quick", "--out", str(tmp_path / "x")])
+    argv = ["bench", "--quick", "--out", str(tmp_path / "x")]
+    args = build_parser(argv).parse_args(argv)
     assert args._run.__module__ == "spatiallm_rgbb.bench.command" and args.quick
 
     cfg = BenchConfig.quick(str(tmp_path / "bench"), n_scenes=6, split=(0.67, 0.0, 0.33), max_test_scenes=2,
@@ -209,8 +210,9 @@ def test_quick_bench_runs_end_to_end_and_resumes(tmp_path):
     assert set(gate) >= {"wall_gap", "extent_corr", "wall_f1_corrected", "constant_wall_f1_corrected", "passed"}
     assert gate["passed"] is False  # 3 pretraining steps cannot read anything
     for target in ("door", "window", "furniture"):
-        assert set(data["probe"][target]) == {"raw", "rgbb", "random_code", "rgbb_shift"}
-        assert data["probe"][target]["raw"]["seeds"] == [0]
+        assert set(data["probe"][target]) == {"raw", "rgbb", "random_code", "rgbb_shift", "frozen_raw", "frozen_rgbb",
+                                              "frozen_random_code"}
+        assert data["probe"][target]["raw"]["seeds"] == [0] and data["probe"][target]["frozen_rgbb"]["seeds"] == [0]
     assert "corr_wall_f1@0.25" in rows["raw"]["metrics"] and "nll_door" in rows["raw"]["metrics"]
     assert rows["raw"]["seeds"] == [0, 1] and rows["naive_fusion"]["seeds"] == [0]
     assert rows["full@perturb"]["seeds"] == [0]  # controls on the first control_seeds (1) seeds only
