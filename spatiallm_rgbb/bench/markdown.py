@@ -74,7 +74,9 @@ def _header(bench: Mapping[str, Any], command: Optional[str]) -> List[str]:
         f"Data: `spatiallm_rgbb.synth` `{cfg['scene_preset']}` scenes (dataset seed {cfg['data_seed']}), "
         f"{bench['num_train_scenes']} train / {bench['num_test_scenes']} test scenes; oracle RGBB from the per-point "
         f"labels. Host: reference tiny host (Qwen2 decoder + Sonata-like encoder), LLM overrides "
-        f"`{cfg['llm_overrides']}`, num_bins {cfg['num_bins']} (grid and layout bins {32 / cfg['num_bins']:.3f} m). "
+        f"`{cfg['llm_overrides']}`, point encoder overrides `{cfg.get('point_overrides') or {}}`, scene overrides "
+        f"`{cfg.get('scene_overrides') or {}}`, answer target `{cfg.get('target', 'all')}`, num_bins {cfg['num_bins']} "
+        f"(grid and layout bins {32 / cfg['num_bins']:.3f} m). "
         + (f"Pretraining (stand-in for a released checkpoint): the raw-input host of each encoder trained "
            f"{cfg['pretrain_steps']} steps (lr {cfg['pretrain_learning_rate']:g}, seed {cfg['pretrain_seed']}) once; every "
            "variant of that encoder starts from it and then trains as below. "
@@ -86,12 +88,6 @@ def _header(bench: Mapping[str, Any], command: Optional[str]) -> List[str]:
         f"wrapped variant, only the listed term switched off in the ablations. Cells: mean ± sample std over seeds.",
         "",
     ]
-    ref = bench.get("reference", {}).get("gt_quantized")
-    if ref:
-        lines += [f"Ceiling: the ground truth after the shift + discretization round trip scores layout F1@.25 "
-                  f"{_f(ref['layout_f1@0.25'])} / @.5 {_f(ref['layout_f1@0.5'])}, box F1@.25 {_f(ref['box_f1@0.25'])} / "
-                  f"@.5 {_f(ref['box_f1@0.5'])} at num_bins {cfg['num_bins']}.", ""]
-
     ref = bench.get("reference", {}).get("gt_quantized")
     if ref:
         lines += [f"Ceiling: the ground truth after the shift + discretization round trip scores layout F1@.25 "
@@ -133,31 +129,39 @@ def gate_section(bench: Mapping[str, Any]) -> List[str]:
 
 
 def probe_section(bench: Mapping[str, Any]) -> List[str]:
-    """The mechanism probe's table (see :mod:`.probe`)."""
+    """The mechanism probe's tables, frozen and joint (see :mod:`.probe`)."""
     probe = bench.get("probe")
     if not probe:
         return []
     if "targets" not in probe:
         return ["## Mechanism probe", "", f"The probe failed: {probe.get('error')}", ""]
     c = probe.get("config", {})
-    variants = ("raw", "rgbb", "random_code", "rgbb_shift")
     lines = ["## Mechanism probe: does the code survive the encoder's pooling? (no LLM)", "",
-             f"Per point-token read-out (encoder + linear head trained together, {c.get('probe_steps')} steps, lr "
-             f"{c.get('probe_learning_rate')}, {probe.get('num_train_scenes')} training / {probe.get('num_test_scenes')} "
-             f"held-out scenes, seeds {list(c.get('probe_seeds', []))}; {probe.get('tokens_per_scene_mean', 0):.0f} "
-             "tokens per scene). Target: does a token hold points of a door / window / furniture; positive rates "
-             + ", ".join(f"{k} {v:.3f}" for k, v in (probe.get("positive_rate") or {}).items())
-             + ". `thin`: door / window tokens of openings of width <= Q1; `clutter`: furniture tokens of scenes with "
-             "furniture count >= Q3. `rgbb_shift` reads the tokens after the shift hook. Cells: mean ± seed std.", "",
-             "| target | " + " | ".join(f"{v} AUC | {v} AP" for v in variants) + " |",
-             "|---|" + "---|---|" * len(variants)]
-    for t, per in probe["targets"].items():
-        cells = []
-        for v in variants:
-            e = per.get(v) or {}
-            cells += [_ms(e.get("auc_mean"), e.get("auc_std")), _ms(e.get("ap_mean"), e.get("ap_std"))]
-        lines.append(f"| {t} | " + " | ".join(cells) + " |")
-    return lines + [""]
+             f"Per point-token read-out on {probe.get('num_train_scenes')} training / {probe.get('num_test_scenes')} "
+             f"held-out scenes, seeds {list(c.get('probe_seeds', []))}, {probe.get('tokens_per_scene_mean') or 0:.0f} "
+             "tokens per scene. Target: does a token hold points of a door / window / furniture (token positive "
+             "rates " + ", ".join(f"{k} {v:.3f}" for k, v in (probe.get("positive_rate") or {}).items()) + "). "
+             "`thin`: door / window tokens of openings of width <= Q1 against every negative token; `clutter`: "
+             "furniture tokens of scenes with furniture count >= Q3. Cells: AUC / AP, mean ± seed std.", ""]
+    tables = (("Frozen encoder (random init; code columns initialised like the other stem columns), linear head "
+               f"only ({probe.get('frozen_head_steps')} full-batch steps)",
+               [f"frozen_{v}" for v in ("raw", "rgbb", "random_code")]),
+              (f"Encoder + linear head trained together ({c.get('probe_steps')} steps, lr {c.get('probe_learning_rate')}, "
+               "one scene per step); `rgbb_shift` reads the tokens after the shift hook",
+               ["raw", "rgbb", "random_code", "rgbb_shift"]))
+    for title, variants in tables:
+        if not any(v in per for per in probe["targets"].values() for v in variants):
+            continue
+        lines += [f"{title}:", "", "| target | " + " | ".join(f"{v} AUC | {v} AP" for v in variants) + " |",
+                  "|---|" + "---|---|" * len(variants)]
+        for t, per in probe["targets"].items():
+            cells = []
+            for v in variants:
+                e = per.get(v) or {}
+                cells += [_ms(e.get("auc_mean"), e.get("auc_std")), _ms(e.get("ap_mean"), e.get("ap_std"))]
+            lines.append(f"| {t} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def _ms(mean: Optional[float], std: Optional[float]) -> str:
@@ -201,6 +205,8 @@ def render_markdown(bench: Mapping[str, Any], rows: Mapping[str, Mapping], check
                     plots: Mapping[str, Any], command: Optional[str] = None) -> str:
     """The whole ``results.md``."""
     lines = _header(bench, command) + gate_section(bench) + probe_section(bench)
+    if plots.get("probe"):
+        lines += [f"![mechanism probe]({plots['probe']})", ""]
     trained = [k for k in rows if not k.startswith("floor_")]
     if trained:
         lines += _tables(rows, plots)
