@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -207,19 +208,19 @@ def test_skip_existing_continues_where_a_run_stopped(files, tmp_path, monkeypatc
     assert code == 0 and "2 of 2 layouts exist" in err
 
 
-# One interpreter loads the model once, then forks writers: each reruns `infer` on one scene over the same output,
-# the generated text a layout of N identical walls whose position changes every run, fsync slowed down so that
-# kills land inside the output write (temporary file written, not yet renamed over the old one). The parent
-# SIGKILLs each writer after a delay and keeps a copy of the output as the kill left it; the last writer gets
-# SIGINT (Ctrl-C) instead and its exit code is printed.
+# Each writer is a fresh interpreter (no fork: forking a process that has loaded torch can deadlock): it loads the
+# model once, then reruns `infer` on one scene over the same output in a loop, the generated text a layout of N
+# identical walls whose position changes every run, fsync slowed down so that kills land inside the output write
+# (temporary file written, not yet renamed over the old one). It prints "ready" after its first complete run. The
+# test SIGKILLs each writer after a delay and keeps a copy of the output as the kill left it; the last writer gets
+# SIGINT (Ctrl-C) instead.
 _WRITER = r"""
-import itertools, os, shutil, signal, sys, time
+import itertools, os, sys, time
 import spatiallm_rgbb.infer as infer
-cloud, out, model_dir, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
-delays = [float(d) for d in sys.argv[5].split(",")]
+cloud, out, model_dir, n, first = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
 loaded = infer.loading.load_model(model_dir, dtype="float32", device="cpu")
 infer.loading.load_model = lambda *a, **k: loaded
-runs = itertools.count(1)
+runs = itertools.count(first)
 def text(model, tok, rows, **kw):
     i = next(runs)
     return "\n".join(f"wall_{k}=Wall({i},{i},0,{i + 40},{i},0,100,8)" for k in range(n))
@@ -230,30 +231,25 @@ def slow_fsync(fd):
     real_fsync(fd)
 os.fsync = slow_fsync
 argv = ["-p", cloud, "-o", out, "-m", model_dir, "--device", "cpu", "--inference_dtype", "float32", "--no_cleanup"]
-assert infer.main(argv) == 0
-def writer(first_done):
-    rc = 0
-    while rc == 0:
-        rc = infer.main(argv)
-        if not first_done:
-            os.write(ready_w, b"x")
-            first_done = True
-    os._exit(rc)
-for k, delay in enumerate(delays + [0.05]):
-    ready_r, ready_w = os.pipe()
-    pid = os.fork()
-    if pid == 0:
-        writer(False)
-    os.read(ready_r, 1)  # one complete run behind it: the output is a complete layout of this writer
-    time.sleep(delay)
-    last = k == len(delays)
-    os.kill(pid, signal.SIGINT if last else signal.SIGKILL)
-    _, status = os.waitpid(pid, 0)
-    if last:
-        print("sigint_exit", os.waitstatus_to_exitcode(status), flush=True)
-    else:
-        shutil.copyfile(out, f"{out}.kill{k}")
+rc = infer.main(argv)
+print("ready", flush=True)
+while rc == 0:
+    rc = infer.main(argv)
+sys.exit(rc)
 """
+
+
+def _start_writer(files: Path, out: Path, n: int, first: int) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1", TOKENIZERS_PARALLELISM="false")
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(files / SCENE), str(out), str(files / "model"), str(n),
+                             str(first)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    ready, _, _ = select.select([proc.stdout], [], [], 300)
+    line = proc.stdout.readline() if ready else ""
+    if line.strip() != "ready":
+        proc.kill()
+        _, err = proc.communicate(timeout=60)
+        pytest.fail(f"writer did not complete a first run: {line!r}\n{err[-3000:]}")
+    return proc
 
 
 def _complete_layout(path: Path, n: int) -> bool:
@@ -264,14 +260,18 @@ def _complete_layout(path: Path, n: int) -> bool:
 
 @pytest.mark.slow
 def test_sigkill_during_output_writes_leaves_a_complete_layout_and_ctrl_c_no_traceback(files, tmp_path):
-    n, delays = 300, (0.0, 0.013, 0.029, 0.047, 0.071)
+    n, delays = 300, (0.0, 0.017, 0.041)
     out = tmp_path / "scene.txt"
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.run([sys.executable, "-c", _WRITER, str(files / SCENE), str(out), str(files / "model"), str(n),
-                           ",".join(map(str, delays))], capture_output=True, text=True, env=env, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    for k in range(len(delays)):
-        assert _complete_layout(Path(f"{out}.kill{k}"), n), k
-    assert "sigint_exit 130" in proc.stdout, proc.stdout + proc.stderr[-2000:]
-    assert "interrupted" in proc.stderr and "--skip_existing" in proc.stderr and "Traceback" not in proc.stderr
+    for k, delay in enumerate(delays):
+        proc = _start_writer(files, out, n, first=1 + 100_000 * k)
+        time.sleep(delay)
+        proc.kill()
+        proc.communicate(timeout=60)
+        assert _complete_layout(out, n), f"kill {k} (after {delay} s) left an incomplete layout"
+    proc = _start_writer(files, out, n, first=1 + 100_000 * len(delays))
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-3000:]
+    assert "interrupted" in err and "--skip_existing" in err and "Traceback" not in err, err[-3000:]
     assert _complete_layout(out, n)
