@@ -152,8 +152,12 @@ def _read(pcd: str, label_property: Optional[str], labels: Optional[str], drop_n
             cloud = read_point_cloud(pcd, label_property=label_property, labels_path=labels,
                                      nonfinite="drop" if drop_nonfinite else "error")
         except ValueError as exc:
-            raise ValueError(str(exc).replace("drop them (nonfinite='drop')", "pass --drop_nonfinite to drop them")
-                             ) from None
+            # the reader names its Python argument; a colorize user needs the flag
+            message = str(exc)
+            for api_hint, flag_hint in (("drop them (nonfinite='drop')", "pass --drop_nonfinite to drop them"),
+                                        ("pass drop_nonfinite=True", "pass --drop_nonfinite")):
+                message = message.replace(api_hint, flag_hint)
+            raise ValueError(message) from None
     n_bad = int(cloud.num_nonfinite)
     pts = cloud.points
     return pts, cloud.colors_or_black, cloud.labels, pts.shape[0] + n_bad, n_bad
