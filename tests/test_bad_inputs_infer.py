@@ -142,6 +142,8 @@ ROWS = {
                        ("nope_layout.txt",)),
     "layout_not_utf8": (SCENE, "o.txt", (*ADAPTER, "--layout", "{root}/bad/layout_latin1.txt"), "model",
                         ("layout_latin1.txt", "UTF-8")),
+    "box_margin_negative": (SCENE, "o.txt", (*ADAPTER, "--layout", "{root}/layout.txt", "--box_margin", "-0.1"),
+                            "model", ("box_margin",)),
     "two_sources": (SCENE, "o.txt", (*ADAPTER, "--layout", "{root}/layout.txt", "--labels", "{root}/labels/scene.npy"),
                     "model", ("at most one",)),
     "source_without_adapter": (SCENE, "o.txt", ("--layout", "{root}/layout.txt"), "model", ("--adapter",)),

@@ -204,3 +204,17 @@ def test_load_model_accepts_a_lora_bundle_as_adapter(files, tmp_path):
     result = infer.predict_layout(model, tok, files["points"], files["colors"], files["groups"], max_new_tokens=4,
                                   do_sample=False)
     assert result.group_counts[FURNITURE] > 0 and isinstance(result.text, str)
+
+
+def test_layout_source_honours_box_margin(tmp_path):
+    """infer's oracle source passes --box_margin through: a point 2 cm outside a box is furniture only with a margin."""
+    from types import SimpleNamespace
+
+    from spatiallm_rgbb.data.sources import SemanticSource, scene_groups
+
+    path = tmp_path / "layout.txt"
+    path.write_text("bbox_0=Bbox(sofa,2.0,2.0,0.5,0.0,1.0,1.0,1.0)\n")
+    cloud = SimpleNamespace(points=np.array([[2.0, 2.52, 0.5], [2.0, 2.0, 0.5]]), labels=None, path="cloud.ply")
+    tight, _ = scene_groups(cloud, SemanticSource("layout", str(path), box_margin=0.0), voxel_size=0.05)
+    loose, _ = scene_groups(cloud, SemanticSource("layout", str(path), box_margin=0.05), voxel_size=0.05)
+    assert tight.tolist() == [0, 1] and loose.tolist() == [1, 1]

@@ -47,6 +47,7 @@ class SemanticSource:
         label_map: for labels: a JSON path, a mapping, or ``"groups"``.
         label_property: the PLY property name for ``kind == "label_property"``.
         target_group: the active group of a target-only input.
+        box_margin: for ``layout``: metres added to each box half-extent by the oracle (None: the oracle's default).
     """
 
     kind: Optional[str] = None
@@ -54,6 +55,7 @@ class SemanticSource:
     label_map: Any = None
     label_property: Optional[str] = None
     target_group: str = "furniture"
+    box_margin: Optional[float] = None
 
 
 def source_file_for(folder: str, kind: str, cloud_path: str) -> str:
@@ -145,7 +147,8 @@ def target_groups(points: np.ndarray, path: str, group: str, voxel_size: float) 
         raise ValueError(f"{path}: {exc}") from None
 
 
-def _layout_groups(points: np.ndarray, path: str, precedence) -> Tuple[np.ndarray, List[str]]:
+def _layout_groups(points: np.ndarray, path: str, precedence,
+                   box_margin: Optional[float] = None) -> Tuple[np.ndarray, List[str]]:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"layout file not found: {path}")
     try:
@@ -155,7 +158,8 @@ def _layout_groups(points: np.ndarray, path: str, precedence) -> Tuple[np.ndarra
         raise ValueError(f"{path}: not a UTF-8 layout text file ({exc.reason} at byte {exc.start})") from None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = oracle_from_text(points, text, source=path, precedence=precedence)
+        margins = {} if box_margin is None else {"box_margin": box_margin}
+        res = oracle_from_text(points, text, source=path, precedence=precedence, **margins)
     return res.groups, list(res.warnings)
 
 
@@ -181,7 +185,7 @@ def scene_groups(cloud, source: SemanticSource, voxel_size: float, precedence=No
             raise ValueError(f"{where}: no labels were read")
         return labels_to_groups(cloud.labels, lm, num_points=pts.shape[0], where=where), []
     if source.kind == "layout":
-        return _layout_groups(pts, source.path, precedence)
+        return _layout_groups(pts, source.path, precedence, source.box_margin)
     if source.kind == "masks":
         return lifted_groups(pts, source.path, voxel_size, precedence)
     if source.kind == "target":

@@ -30,6 +30,7 @@ from .. import compat
 from ..atomic_io import atomic_write_text
 from ..data.groups import parse_precedence
 from ..data.preprocess import grid_size_for
+from ..data.oracle import DEFAULT_BOX_MARGIN
 from ..data.sources import SOURCE_KINDS, SemanticSource, scene_groups, source_file_for
 from ..layout.categories import ARKITSCENES_17, SPATIALLM_59
 from ..models.registration import HostRegistrationError
@@ -104,7 +105,8 @@ def source_for(args: argparse.Namespace, cloud: str, folder_input: bool) -> Sema
         path = source_file_for(path, kind, cloud)
     elif not os.path.isfile(path):
         raise FileNotFoundError(f"--{kind} {path}: no such file")
-    return SemanticSource(kind, path, args.label_map, None, args.target_group)
+    return SemanticSource(kind, path, args.label_map, None, args.target_group,
+                          box_margin=getattr(args, "box_margin", None))
 
 
 def check_categories(categories: Sequence[str]) -> List[str]:
@@ -290,6 +292,8 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     src.add_argument("--target_group", default="furniture", choices=["furniture", "wall", "opening"],
                      help="the target's colour")
     src.add_argument("--precedence", default="opening,furniture,wall", help="overlap / tie precedence, highest first")
+    src.add_argument("--box_margin", type=float, default=DEFAULT_BOX_MARGIN,
+                     help="--layout oracle: metres added to each box half-extent (scanned surfaces lie just outside)")
     src.add_argument("--voxel_rule", default="majority", choices=["majority", "precedence", "kept"],
                      help="how a voxel's code is chosen")
     src.add_argument("--intensity", type=float, default=1.0, help="code intensity s in (0, 1]")
