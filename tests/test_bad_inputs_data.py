@@ -394,6 +394,7 @@ SYNTH = {
     "density_zero": (["--points-per-m2", "0"], ["points_per_m2", "positive"]),
     "density_negative": (["--points-per-m2", "-5"], ["points_per_m2"]),
     "density_nan": (["--points-per-m2", "nan"], ["points_per_m2"]),
+    "density_inf": (["--points_per_m2", "inf"], ["points_per_m2", "finite"]),
 }
 
 
@@ -401,6 +402,13 @@ SYNTH = {
 def test_synth_command_bad_input(tmp_path, case):
     extra, names = case
     assert_command_error([str(tmp_path / "out"), "--tiny", *extra], *names, main=synth_main)
+
+
+def test_synth_refuses_a_file_as_output_folder(tmp_path):
+    out = tmp_path / "a_file"
+    out.write_text("not a folder")
+    assert_command_error([str(out), "--tiny", "--scenes", "1"], "a_file", "existing file", main=synth_main)
+    assert out.read_text() == "not a folder"
 
 
 def test_synth_refuses_existing_dataset_without_overwrite(tmp_path):

@@ -6,6 +6,7 @@ Also ``python -m spatiallm_rgbb.synth ...``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -41,6 +42,9 @@ def run(a: argparse.Namespace) -> int:
         except ValueError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
+    if os.path.exists(a.out_dir) and not os.path.isdir(a.out_dir):
+        print(f"error: output folder {a.out_dir!r} is an existing file; give a folder path", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     try:
         rows = write_dataset(a.out_dir, a.scenes, a.seed, cfg, split=tuple(a.split), overwrite=a.overwrite)

@@ -6,6 +6,8 @@ Two presets: :meth:`SceneConfig.default` (a typical scene has about 20k-60k poin
 
 from __future__ import annotations
 
+import math
+
 import dataclasses
 from dataclasses import dataclass
 from typing import Any, Tuple
@@ -166,12 +168,14 @@ class SceneConfig:
                 f"must fit below wall_height min {self.wall_height[0]} - 0.1 m"
             )
         for name in ("points_per_m2",):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"SceneConfig.{name}: expected a positive number, got {getattr(self, name)!r}")
+            value = float(getattr(self, name))
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"SceneConfig.{name}: expected a finite positive number, got {getattr(self, name)!r}")
         for name in ("noise_std", "surface_density_jitter", "colour_noise_std", "yaw_jitter", "window_pane_density",
                      "outside_ground_density"):
-            if not float(getattr(self, name)) >= 0:
-                raise ValueError(f"SceneConfig.{name}: expected a number >= 0, got {getattr(self, name)!r}")
+            value = float(getattr(self, name))
+            if not (value >= 0 and math.isfinite(value)):
+                raise ValueError(f"SceneConfig.{name}: expected a finite number >= 0, got {getattr(self, name)!r}")
         if int(self.placement_tries) < 1:
             raise ValueError(f"SceneConfig.placement_tries: expected >= 1, got {self.placement_tries!r}")
         if self.max_points is not None and int(self.max_points) < 1:
