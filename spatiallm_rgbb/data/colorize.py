@@ -33,7 +33,7 @@ from ..layout import Layout
 from .groups import GroupLike, default_label_map, labels_to_groups, load_label_map, normalize_class_name, parse_precedence
 from .oracle import DEFAULT_BOX_MARGIN, DEFAULT_FLOOR_BAND, oracle_labels
 from .ply import cleanup as do_cleanup
-from .ply import read_point_cloud, write_point_cloud
+from .ply import NonFinitePointsError, read_point_cloud, write_point_cloud
 from .preprocess import DEFAULT_NUM_BINS, grid_size_for, preprocess_point_cloud
 from .voxel import VOXEL_RULES
 
@@ -151,13 +151,10 @@ def _read(pcd: str, label_property: Optional[str], labels: Optional[str], drop_n
         try:
             cloud = read_point_cloud(pcd, label_property=label_property, labels_path=labels,
                                      nonfinite="drop" if drop_nonfinite else "error")
-        except ValueError as exc:
+        except NonFinitePointsError as exc:
             # the reader names its Python argument; a colorize user needs the flag
-            message = str(exc)
-            for api_hint, flag_hint in (("drop them (nonfinite='drop')", "pass --drop_nonfinite to drop them"),
-                                        ("pass drop_nonfinite=True", "pass --drop_nonfinite")):
-                message = message.replace(api_hint, flag_hint)
-            raise ValueError(message) from None
+            raise NonFinitePointsError(exc.path, exc.count, exc.total, exc.first_row,
+                                       hint="pass --drop_nonfinite") from None
     n_bad = int(cloud.num_nonfinite)
     pts = cloud.points
     return pts, cloud.colors_or_black, cloud.labels, pts.shape[0] + n_bad, n_bad

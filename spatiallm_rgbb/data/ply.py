@@ -40,6 +40,18 @@ PathLike = Union[str, os.PathLike]
 GROUP_PROPERTY = "rgbb_group"
 
 
+class NonFinitePointsError(ValueError):
+    """Points with NaN/inf coordinates where the caller asked for an error (``nonfinite="error"``).
+
+    Attributes: ``path``, ``count`` (bad rows), ``total`` (rows read), ``first_row`` (index of the first bad row).
+    """
+
+    def __init__(self, path: str, count: int, total: int, first_row: int, hint: str = "pass drop_nonfinite=True"):
+        self.path, self.count, self.total, self.first_row = path, count, total, first_row
+        super().__init__(f"{path}: {count} of {total} points have NaN/inf coordinates (first at row {first_row}); "
+                         f"clean the file or {hint}")
+
+
 @dataclass
 class CloudData:
     """A point cloud read from disk (N points).
@@ -300,10 +312,7 @@ def read_point_cloud(
     num_nonfinite = int(bad.sum())
     keep = None
     if num_nonfinite and nonfinite == "error":
-        raise ValueError(
-            f"{path}: {num_nonfinite} of {len(pts)} points have NaN/inf coordinates (first at row "
-            f"{int(np.flatnonzero(bad)[0])}); clean the file or pass drop_nonfinite=True"
-        )
+        raise NonFinitePointsError(str(path), num_nonfinite, len(pts), int(np.flatnonzero(bad)[0]))
     if num_nonfinite and nonfinite == "drop":
         if bad.all():
             raise ValueError(f"{path}: all {len(pts)} points have NaN/inf coordinates")
