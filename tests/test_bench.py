@@ -351,3 +351,13 @@ def test_target_layout_narrows_the_answer():
     assert len(walls.walls) == 1 and not walls.doors and not walls.bboxes and len(lay.bboxes) == 1
     with pytest.raises(ValueError, match="unknown benchmark target"):
         target_layout(lay, "rooms")
+
+
+def test_python_m_bench_takes_the_kebab_case_spellings_too(capsys):
+    from spatiallm_rgbb.bench.command import main
+
+    with pytest.raises(SystemExit) as exc:  # parsed as --pretrain_steps (a bad value), not as an unknown flag
+        main(["--quick", "--pretrain-steps", "x"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --pretrain_steps: invalid int value: 'x'" in err and "unrecognized" not in err

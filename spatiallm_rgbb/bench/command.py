@@ -17,6 +17,7 @@ import shlex
 import sys
 from typing import List, Optional
 
+from ..cliutils import apply_conventions
 from .config import BenchConfig
 from .variants import VARIANTS
 
@@ -67,6 +68,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also run the mechanism probe (per-token door / window / furniture read-out, no LLM)")
     p.add_argument("--probe_steps", type=int, default=None, help="training steps of each probe read-out")
     p.add_argument("--probe_seeds", type=int, nargs="+", default=None, help="seeds of the probe")
+    p.add_argument("--calibrate", action="store_true",
+                   help="also run the calibration: one long run of the door task per arm (raw and RGBB by default), "
+                        "evaluated every --calibration_every steps (door-line gap, wall-id accuracy, along-wall error, "
+                        "attention on door tokens, door F1)")
+    p.add_argument("--calibrate_only", action="store_true",
+                   help="run the calibration (and the floors) only: no variants; the gate only with --pretrain_steps")
+    p.add_argument("--calibration_steps", type=int, default=None, help="training steps per calibration arm (default 6000)")
+    p.add_argument("--calibration_every", type=int, default=None, help="steps between calibration evaluations (default 1000)")
+    p.add_argument("--calibration_variants", nargs="+", default=None, choices=[v.name for v in VARIANTS], metavar="NAME",
+                   help="the calibration's arms (default raw rgbb_noshift)")
     p.add_argument("--gate_only", action="store_true",
                    help="pretrain the raw host and run the reading gate (and the probe with --probe), no variants")
     p.add_argument("--require_gate", action="store_true",
@@ -92,7 +103,8 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
                       ("num_bins", "num_bins"), ("max_test_scenes", "max_test_scenes"),
                       ("max_new_tokens", "max_new_tokens"), ("jobs", "jobs"), ("threads", "threads"),
                       ("target", "target"), ("scene_preset", "scene_preset"), ("point_overrides", "point_overrides"),
-                      ("pretrain_lr", "pretrain_learning_rate"), ("probe_steps", "probe_steps")):
+                      ("pretrain_lr", "pretrain_learning_rate"), ("probe_steps", "probe_steps"),
+                      ("calibration_steps", "calibration_steps"), ("calibration_every", "calibration_every")):
         value = getattr(args, arg, None)
         if value is not None:
             changes[name] = value
@@ -108,13 +120,18 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         changes["probe_seeds"] = tuple(args.probe_seeds)
     if getattr(args, "scene_overrides", None) is not None:
         changes["scene_overrides"] = args.scene_overrides
-    for flag in ("probe", "require_gate"):
+    if getattr(args, "calibration_variants", None) is not None:
+        changes["calibration_variants"] = tuple(args.calibration_variants)
+    for flag in ("probe", "require_gate", "calibrate"):
         if getattr(args, flag, False):
             changes[flag] = True
     if args.variants is not None:
         changes["variants"] = tuple(args.variants)
     if getattr(args, "gate_only", False):
         changes["variants"] = ()
+    if getattr(args, "calibrate_only", False):
+        changes["variants"] = ()
+        changes["calibrate"] = True
     if args.quick:
         return BenchConfig.quick(out_dir=args.out or "rgbb_bench_quick", **changes)
     return BenchConfig.real(out_dir=args.out or "rgbb_bench", **changes)
@@ -158,6 +175,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     p = argparse.ArgumentParser(prog="spatiallm-rgbb bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(p)
+    apply_conventions(p)  # as the spatiallm-rgbb CLI: snake_case flags, hidden kebab-case aliases
     args = p.parse_args(argv)
     args._argv = argv
     return run(args)

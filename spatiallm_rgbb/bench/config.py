@@ -72,6 +72,9 @@ class BenchConfig:
         require_gate: skip every LLM variant when the pretrained raw host fails the gate (the report says so).
         probe: run the mechanism probe (per-token door / window / furniture read-out on encoder tokens).
         probe_steps, probe_seeds, probe_learning_rate, probe_train_scenes, probe_test_scenes: its budget.
+    Calibration (:mod:`.calibrate`; the door task watched over one long training run per arm):
+        calibrate: run it. calibration_steps: steps per arm (from the seeded random host, lr
+        ``pretrain_learning_rate``); calibration_every: steps between evaluations; calibration_variants: the arms.
     Execution:
         out_dir: results folder; per task ``runs/<variant>/seed<k>/result.json`` (finished tasks are reused when
             the config fingerprint matches).
@@ -123,6 +126,10 @@ class BenchConfig:
     probe_learning_rate: float = 3e-3
     probe_train_scenes: int = 60
     probe_test_scenes: int = 30
+    calibrate: bool = False
+    calibration_steps: int = 6000
+    calibration_every: int = 1000
+    calibration_variants: Tuple[str, ...] = ("raw", "rgbb_noshift")
 
     variants: Optional[Tuple[str, ...]] = None
     jobs: int = 1
@@ -146,6 +153,12 @@ class BenchConfig:
             raise ValueError("BenchConfig.seeds must list at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"BenchConfig.seeds has duplicates: {self.seeds}")
+        for name in ("calibration_steps", "calibration_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"BenchConfig.{name} must be a positive integer, got {getattr(self, name)!r}")
+        self.calibration_variants = tuple(self.calibration_variants)
+        if not self.calibration_variants:
+            raise ValueError("BenchConfig.calibration_variants must list at least one variant")
         if not self.learning_rate > 0:
             raise ValueError(f"BenchConfig.learning_rate must be > 0, got {self.learning_rate}")
         self.seeds = tuple(int(s) for s in self.seeds)
@@ -202,6 +215,15 @@ class BenchConfig:
         d = {k: v for k, v in self.to_dict().items() if k in self.PROBE_FIELDS}
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
+    CALIBRATION_FIELDS = PRETRAIN_FIELDS[:-3] + ("max_test_scenes", "max_new_tokens", "pretrain_learning_rate",
+                                                  "pretrain_seed", "base_rgbb", "calibration_steps",
+                                                  "calibration_every")
+
+    def calibration_fingerprint(self) -> str:
+        """A hash of what changes a calibration arm (data, host, schedule, evaluation points; not the arm list)."""
+        d = {k: v for k, v in self.to_dict().items() if k in self.CALIBRATION_FIELDS}
+        return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
     def reference_fingerprint(self) -> str:
         """A hash of what changes the prior floors and the reading gate: the pretrained host, the test scenes and
         the seeds (one random floor per seed); not the fine-tuning."""
@@ -213,7 +235,8 @@ class BenchConfig:
         """A hash of everything that changes a task's result (not out_dir, variants, jobs, threads)."""
         d = self.to_dict()
         for k in ("out_dir", "variants", "jobs", "threads", "preset", "probe", "probe_steps", "probe_seeds",
-                  "probe_learning_rate", "probe_train_scenes", "probe_test_scenes", "require_gate"):
+                  "probe_learning_rate", "probe_train_scenes", "probe_test_scenes", "require_gate", "calibrate",
+                  "calibration_steps", "calibration_every", "calibration_variants"):
             d.pop(k, None)
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 

@@ -128,6 +128,40 @@ def gate_section(bench: Mapping[str, Any]) -> List[str]:
     return lines + [""]
 
 
+CALIBRATION_COLUMNS: Tuple[Tuple[str, str, int], ...] = (
+    ("step", "step", 0), ("nll_door", "NLL door", 3), ("door_gap", "door gap", 4), ("wall_gap", "wall gap", 4),
+    ("wall_id_acc", "wall-id acc", 3), ("wall_id_prior_acc", "prior", 3), ("along_wall_err_m", "along-wall err (m)", 2),
+    ("along_wall_mean_err_m", "mean baseline (m)", 2), ("door_attention_ratio", "door attention (x uniform)", 2),
+    ("door_f1@0.25", "Door F1@.25", 3), ("corr_door_f1@0.25", "Door F1c@.25", 3), ("corr_wall_f1@0.25", "Wall F1c@.25", 3),
+)
+
+
+def calibration_section(bench: Mapping[str, Any]) -> List[str]:
+    """The calibration run's curves, one table per arm (see :mod:`.calibrate`)."""
+    cal = bench.get("calibration")
+    if not cal:
+        return []
+    lines = ["## Calibration: does door reading emerge? (one long run per arm)", "",
+             f"Each arm trains the seeded random host on the door task for {cal.get('steps')} steps (the same data "
+             f"order, schedule and seed), evaluated every {cal.get('every')} steps on the test split. Door gap: "
+             "teacher-forced door-line loss with another scene's points minus with its own (0: the door lines do not "
+             "depend on the points). Wall-id accuracy: the wall id of each true door line, teacher-forced, beside "
+             "always answering the training doors' most common id. Along-wall error: the door position decoded "
+             "given the true answer up to its wall id, against the training doors' mean position along their wall. "
+             "Door attention: attention from door-line positions to point tokens holding door points, relative to "
+             "their share of the point tokens (1: uniform).", ""]
+    for name, arm in (cal.get("arms") or {}).items():
+        curve = arm.get("curve") or []
+        lines += [f"**`{name}`** ({arm.get('label', name)}; {arm.get('train_time_s', 0) / 60:.0f} min)", "",
+                  "| " + " | ".join(c[1] for c in CALIBRATION_COLUMNS) + " |",
+                  "|" + "---|" * len(CALIBRATION_COLUMNS)]
+        for e in curve:
+            lines.append("| " + " | ".join(str(e.get(k)) if d == 0 else _f(e.get(k), d) for k, _, d in CALIBRATION_COLUMNS)
+                         + " |")
+        lines.append("")
+    return lines
+
+
 def probe_section(bench: Mapping[str, Any]) -> List[str]:
     """The mechanism probe's tables, frozen and joint (see :mod:`.probe`)."""
     probe = bench.get("probe")
@@ -207,6 +241,9 @@ def render_markdown(bench: Mapping[str, Any], rows: Mapping[str, Mapping], check
     lines = _header(bench, command) + gate_section(bench) + probe_section(bench)
     if plots.get("probe"):
         lines += [f"![mechanism probe]({plots['probe']})", ""]
+    lines += calibration_section(bench)
+    if plots.get("calibration"):
+        lines += [f"![calibration curves]({plots['calibration']})", ""]
     trained = [k for k in rows if not k.startswith("floor_")]
     if trained:
         lines += _tables(rows, plots)

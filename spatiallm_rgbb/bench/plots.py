@@ -117,3 +117,32 @@ def plot_probe(probe: Mapping, path: Path, targets: Sequence[str] = ("door", "wi
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return str(path)
+
+
+CALIBRATION_PANELS = (("door_gap", "door-line gap (nats/token)"), ("wall_id_acc", "door wall-id accuracy"),
+                      ("along_wall_err_m", "along-wall error (m)"), ("door_attention_ratio", "door attention (x uniform)"))
+
+
+def plot_calibration(calibration: Mapping, path: Path) -> Optional[str]:
+    """The calibration curves: one panel per reading measure, one line per arm (dashed: its baseline)."""
+    arms = (calibration or {}).get("arms") or {}
+    if not any(a.get("curve") for a in arms.values()):
+        return None
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(CALIBRATION_PANELS), figsize=(4.0 * len(CALIBRATION_PANELS), 3.4))
+    baselines = {"wall_id_acc": "wall_id_prior_acc", "along_wall_err_m": "along_wall_mean_err_m"}
+    for ax, (key, title) in zip(axes, CALIBRATION_PANELS):
+        for name, arm in arms.items():
+            pts = [(e["step"], e[key]) for e in arm.get("curve") or [] if e.get(key) is not None]
+            if pts:
+                line, = ax.plot(*zip(*pts), marker="o", ms=3, label=name)
+                base = [(e["step"], e[baselines[key]]) for e in arm["curve"] if e.get(baselines.get(key, "")) is not None]
+                if base:
+                    ax.plot(*zip(*base), ls="--", color=line.get_color(), alpha=0.6)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("step")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)

@@ -1,7 +1,7 @@
 """Benchmark report: ``results.json``, ``results.md`` and PNGs (a bar chart per metric, the control-strength curve).
 
 Statistics live in :mod:`.stats` (rows over seeds, paired comparisons), the text in :mod:`.markdown`, the figures in
-:mod:`.plots`; ``results.json`` carries ``rows``, ``honesty``, ``gate``, ``probe`` and ``floors`` beside the raw
+:mod:`.plots`; ``results.json`` carries ``rows``, ``honesty``, ``gate``, ``probe``, ``calibration`` and ``floors`` beside the raw
 task results.
 """
 
@@ -12,7 +12,7 @@ from typing import Any, Dict, Mapping, Optional
 
 from .io import write_json, write_text
 from .markdown import render_markdown
-from .plots import plot_control_curve, plot_metric_bars, plot_probe
+from .plots import plot_calibration, plot_control_curve, plot_metric_bars, plot_probe
 from .stats import ALL_METRICS, aggregate, code_sensitivity, compare, honesty
 
 __all__ = ["aggregate", "code_sensitivity", "compare", "honesty", "write_report"]
@@ -33,8 +33,10 @@ def write_report(bench: Mapping[str, Any], out_dir, command: Optional[str] = Non
             bars[m] = str(Path(p).relative_to(out))
     curve = plot_control_curve(rows, plots_dir / "control_strength.png")
     probe_png = plot_probe(bench.get("probe") or {}, plots_dir / "probe.png")
+    cal_png = plot_calibration(bench.get("calibration") or {}, plots_dir / "calibration.png")
     plots = {"bars": bars, "control_curve": str(Path(curve).relative_to(out)) if curve else None,
-             "probe": str(Path(probe_png).relative_to(out)) if probe_png else None}
+             "probe": str(Path(probe_png).relative_to(out)) if probe_png else None,
+             "calibration": str(Path(cal_png).relative_to(out)) if cal_png else None}
     if command is None:
         command = bench.get("command")
     md = render_markdown(bench, rows, checks, plots, command)

@@ -18,6 +18,7 @@ import transformers
 
 from .config import BenchConfig
 from .floors import prior_floors, quantization_ceiling
+from .calibrate import load_calibration, run_calibration
 from .gate import load_gate, run_gate
 from .hosts import load_pretrain_result, needed_backbones, pretrain_dir
 from .io import write_json, write_text
@@ -131,12 +132,16 @@ def _run_bench(cfg: BenchConfig, log: Log, report: bool, command: Optional[str],
         f"target {cfg.target}")
     floors = prior_floors(cfg, root, train_recs, test_recs, meta_csv, log)
     pretrained = _pretrain_all(cfg, log)
-    gate = run_gate(cfg, pretrained, floors)
+    tasks = plan_tasks(cfg)
+    # the gate checks the host the variants start from: nothing to check without pretraining or variants
+    gate = run_gate(cfg, pretrained, floors) if cfg.pretrain_steps > 0 or tasks else None
     if gate is not None:
         log(f"[gate] {'PASSED' if gate['passed'] else 'FAILED'}: wall gap {gate['wall_gap']}, extent corr "
             f"{gate['extent_corr']}, corrected wall F1 {gate['wall_f1_corrected']} vs constant "
             f"{gate['constant_wall_f1_corrected']}")
-    tasks = plan_tasks(cfg)
+    calibration = None
+    if cfg.calibrate:
+        calibration = load_calibration(cfg) or run_calibration(cfg, log)
     skipped: List[str] = []
     if cfg.require_gate and gate is not None and not gate["passed"]:
         skipped = sorted({t.variant for t in tasks})
@@ -147,7 +152,7 @@ def _run_bench(cfg: BenchConfig, log: Log, report: bool, command: Optional[str],
     probe = probe or new_probe
     bench = {
         "config": cfg.to_dict(), "fingerprint": cfg.fingerprint(), "machine": machine_info(), "tasks": results,
-        "floors": floors, "gate": gate, "probe": probe, "skipped_variants": skipped, "reference": reference,
+        "floors": floors, "gate": gate, "probe": probe, "calibration": calibration, "skipped_variants": skipped, "reference": reference,
         "pretrained": pretrained, "num_train_scenes": len(train_recs), "num_test_scenes": len(test_recs),
         "wall_time_s": time.perf_counter() - t_start, "command": command,
     }
@@ -166,8 +171,9 @@ def rebuild_report(cfg: BenchConfig, command: Optional[str] = None) -> Dict[str,
     tasks = [r for r in (load_finished(cfg, t) for t in plan_tasks(cfg)) if r is not None]
     gate = load_gate(cfg)
     probe = load_probe(cfg)
-    if not tasks and gate is None and probe is None:
-        raise FileNotFoundError(f"no finished task, gate or probe under {out} matches this configuration "
+    calibration = load_calibration(cfg)
+    if not tasks and gate is None and probe is None and calibration is None:
+        raise FileNotFoundError(f"no finished task, gate, probe or calibration under {out} matches this configuration "
                                 f"(fingerprint {cfg.fingerprint()})")
     root = data_dir_of(cfg)
     test_recs = split_records(root, "test", cfg.max_test_scenes, cfg)
@@ -177,7 +183,7 @@ def rebuild_report(cfg: BenchConfig, command: Optional[str] = None) -> Dict[str,
     bench = {
         "config": cfg.to_dict(), "fingerprint": cfg.fingerprint(), "machine": previous.get("machine") or machine_info(),
         "tasks": tasks, "floors": prior_floors(cfg, root, train_recs, test_recs, meta_csv, log=lambda s: None),
-        "gate": gate, "probe": probe, "skipped_variants": previous.get("skipped_variants", []),
+        "gate": gate, "probe": probe, "calibration": calibration, "skipped_variants": previous.get("skipped_variants", []),
         "reference": {"gt_quantized": quantization_ceiling(cfg, test_recs, meta_csv)},
         "pretrained": {b: r for b in needed_backbones(cfg) if (r := load_pretrain_result(cfg, b)) is not None}
         if cfg.pretrain_steps > 0 else {},
