@@ -111,6 +111,7 @@ def test_calibration_resumes_after_an_interruption_and_is_reported(tmp_path, mon
     for e in raw["curve"] + rgbb["curve"]:
         assert e["nll_door"] > 0 and e["doors"] > 0 and e["door_gap"] is not None
         assert 0 <= e["wall_id_acc"] <= 1 and 0 <= e["wall_id_prior_acc"] <= 1
+        assert "extent_corr" in e and e["extent_mae_m"] >= 0
         assert e["along_wall_err_m"] >= 0 and e["along_wall_mean_err_m"] >= 0 and e["door_attention_ratio"] > 0
     # a fresh wrap's code columns start at zero: both arms start as the same model
     assert rgbb["curve"][0]["nll_door"] == pytest.approx(raw["curve"][0]["nll_door"], abs=1e-6)

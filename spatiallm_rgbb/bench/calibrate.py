@@ -19,7 +19,8 @@ without the evaluations):
   to the point tokens holding door points, as a share of their attention to all point tokens, divided by those
   tokens' share of the point tokens (1: no preference for door tokens);
 * ``door_f1``, ``corr_door_f1`` (and wall / window): SpatialLM-protocol F1@0.25 of full greedy decoding, official
-  and corrected.
+  and corrected; ``extent_corr`` / ``extent_mae_m``: the decoded room extents against the truth (the reading
+  gate's measure, :mod:`.gate`), so the raw arm's curve also says when the host starts to read its walls.
 
 Everything is written under ``calibration/<variant>/``: ``curve.json`` (one entry per evaluated step, appended as it
 goes), the last Trainer checkpoint (``trainer/checkpoint-<step>``: an interrupted run resumes from it) and the
@@ -48,7 +49,8 @@ from ..data.dataset import training_layout_text
 from ..layout import Layout
 from .config import BenchConfig
 from .decode import decode_to_layout, default_max_new_tokens, generate_layouts
-from .evaluate import evaluate_predictions, other_scene_nll, teacher_forced_nll
+from .evaluate import evaluate_predictions, extent_correlation, other_scene_nll, teacher_forced_nll
+from .gate import decoded_extents
 from .hosts import build_variant_model
 from .io import write_json
 from .prepare import (HOST_COLUMNS, BenchCollator, data_dir_of, gt_dir_of, load_tokenizer, make_dataset,
@@ -278,6 +280,8 @@ def evaluate_step(model, variant: Variant, step: int, test_ds, test_recs, tokeni
     for key in ("wall_f1@0.25", "door_f1@0.25", "window_f1@0.25", "corr_wall_f1@0.25", "corr_door_f1@0.25",
                 "corr_window_f1@0.25"):
         entry[key] = summary.get(key)
+    ext = extent_correlation(decoded_extents(step_dir / "pred", test_recs))
+    entry["extent_corr"], entry["extent_mae_m"] = ext["extent_corr"], ext["extent_mae_m"]
     entry["eval_s"] = time.perf_counter() - t0
     return entry
 

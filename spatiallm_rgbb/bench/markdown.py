@@ -133,6 +133,7 @@ CALIBRATION_COLUMNS: Tuple[Tuple[str, str, int], ...] = (
     ("wall_id_acc", "wall-id acc", 3), ("wall_id_prior_acc", "prior", 3), ("along_wall_err_m", "along-wall err (m)", 2),
     ("along_wall_mean_err_m", "mean baseline (m)", 2), ("door_attention_ratio", "door attention (x uniform)", 2),
     ("door_f1@0.25", "Door F1@.25", 3), ("corr_door_f1@0.25", "Door F1c@.25", 3), ("corr_wall_f1@0.25", "Wall F1c@.25", 3),
+    ("extent_corr", "extent r", 2),
 )
 
 
