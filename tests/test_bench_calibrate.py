@@ -44,6 +44,7 @@ def test_training_door_priors_are_the_majority_wall_and_the_mean_fraction():
     priors = training_door_priors([two, one], BenchConfig.quick("unused"))
     assert priors["wall_id"] == 2  # wall_2 holds 2 of the 3 doors
     assert priors["along_fraction"] == pytest.approx(np.mean([21 / 30, 10 / 40, 21 / 30]))
+    assert priors["door_count"] in (1, 2) and priors["window_count"] == 0
     with pytest.raises(ValueError, match="doors"):
         training_door_priors([rec(ANSWER.split("\ndoor_0")[0])], BenchConfig.quick("unused"))
 
@@ -112,6 +113,7 @@ def test_calibration_resumes_after_an_interruption_and_is_reported(tmp_path, mon
         assert e["nll_door"] > 0 and e["doors"] > 0 and e["door_gap"] is not None
         assert 0 <= e["wall_id_acc"] <= 1 and 0 <= e["wall_id_prior_acc"] <= 1
         assert "extent_corr" in e and e["extent_mae_m"] >= 0
+        assert 0 <= e["door_count_acc"] <= 1 and 0 <= e["window_count_prior_acc"] <= 1
         assert e["along_wall_err_m"] >= 0 and e["along_wall_mean_err_m"] >= 0 and e["door_attention_ratio"] > 0
     # a fresh wrap's code columns start at zero: both arms start as the same model
     assert rgbb["curve"][0]["nll_door"] == pytest.approx(raw["curve"][0]["nll_door"], abs=1e-6)
@@ -135,3 +137,18 @@ def test_calibration_refuses_a_task_without_doors(tmp_path):
         run_calibration(_cfg(tmp_path, target="walls"))
     with pytest.raises(ValueError, match="calibration_every"):
         _cfg(tmp_path, calibration_every=0)
+
+
+def test_count_accuracy_compares_decoded_and_true_opening_counts(tmp_path):
+    from spatiallm_rgbb.bench.calibrate import count_accuracy
+
+    rec = lambda i, text: SceneRecord(f"s{i}", np.zeros((1, 3)), np.zeros((1, 3)), Layout.from_text(text),
+                                      np.zeros(1, int))
+    one_door = ANSWER.split("\ndoor_1")[0]
+    recs = [rec(0, ANSWER), rec(1, one_door), rec(2, one_door)]
+    (tmp_path / "s0.txt").write_text(one_door + "\n")  # 1 door decoded, 2 true: wrong
+    (tmp_path / "s1.txt").write_text(one_door + "\n")  # right
+    # s2: no prediction file -> an empty layout, 0 doors: wrong
+    got = count_accuracy(tmp_path, recs, {"door_count": 1, "window_count": 0})
+    assert got["door_count_acc"] == pytest.approx(1 / 3) and got["door_count_prior_acc"] == pytest.approx(2 / 3)
+    assert got["window_count_acc"] == pytest.approx(1.0) and got["window_count_prior_acc"] == pytest.approx(1.0)

@@ -20,7 +20,10 @@ without the evaluations):
   tokens' share of the point tokens (1: no preference for door tokens);
 * ``door_f1``, ``corr_door_f1`` (and wall / window): SpatialLM-protocol F1@0.25 of full greedy decoding, official
   and corrected; ``extent_corr`` / ``extent_mae_m``: the decoded room extents against the truth (the reading
-  gate's measure, :mod:`.gate`), so the raw arm's curve also says when the host starts to read its walls.
+  gate's measure, :mod:`.gate`), so the raw arm's curve also says when the host starts to read its walls;
+* ``door_count_acc`` / ``window_count_acc``: share of test scenes whose decoded answer has the true number of
+  doors / windows, beside ``*_count_prior_acc`` (always the training scenes' most common count): a target that a
+  reader which only averages its point tokens can still get.
 
 Everything is written under ``calibration/<variant>/``: ``curve.json`` (one entry per evaluated step, appended as it
 goes), the last Trainer checkpoint (``trainer/checkpoint-<step>``: an interrupted run resumes from it) and the
@@ -123,7 +126,28 @@ def training_door_priors(records: Sequence, cfg: BenchConfig) -> Dict[str, float
     if not ids:
         raise ValueError("the calibration needs doors in the training scenes; none of them has one")
     values, counts = np.unique(ids, return_counts=True)
-    return {"wall_id": int(values[np.argmax(counts)]), "along_fraction": float(np.mean(fractions))}
+    return {"wall_id": int(values[np.argmax(counts)]), "along_fraction": float(np.mean(fractions)),
+            "door_count": _mode([len(r.load().layout.doors) for r in records]),
+            "window_count": _mode([len(r.load().layout.windows) for r in records])}
+
+
+def _mode(values: Sequence[int]) -> int:
+    found, counts = np.unique(np.asarray(values, dtype=np.int64), return_counts=True)
+    return int(found[np.argmax(counts)])
+
+
+def count_accuracy(pred_dir: Path, records: Sequence, priors: Mapping[str, int]) -> Dict[str, Optional[float]]:
+    """Share of scenes whose decoded layout (``pred_dir/<id>.txt``) has the true number of doors / of windows,
+    and the same for the training prior's count."""
+    out: Dict[str, Optional[float]] = {}
+    truth = [rec.load().layout for rec in records]
+    preds = [Layout.from_file(str(Path(pred_dir) / f"{r.scene_id}.txt"), warn=False)
+             if (Path(pred_dir) / f"{r.scene_id}.txt").is_file() else Layout() for r in records]
+    for kind in ("door", "window"):
+        true_n = [len(getattr(t, kind + "s")) for t in truth]
+        out[f"{kind}_count_acc"] = float(np.mean([len(getattr(p, kind + "s")) == n for p, n in zip(preds, true_n)]))
+        out[f"{kind}_count_prior_acc"] = float(np.mean([priors[f"{kind}_count"] == n for n in true_n]))
+    return out
 
 
 # ============================================================================================== measurements
@@ -282,6 +306,7 @@ def evaluate_step(model, variant: Variant, step: int, test_ds, test_recs, tokeni
         entry[key] = summary.get(key)
     ext = extent_correlation(decoded_extents(step_dir / "pred", test_recs))
     entry["extent_corr"], entry["extent_mae_m"] = ext["extent_corr"], ext["extent_mae_m"]
+    entry.update(count_accuracy(step_dir / "pred", test_recs, priors))
     entry["eval_s"] = time.perf_counter() - t0
     return entry
 
@@ -304,7 +329,8 @@ class CalibrationCallback(TrainerCallback):
         self.log(f"[calibrate] step {step}: door gap {_fmt(entry['door_gap'])}, wall-id acc "
                  f"{_fmt(entry['wall_id_acc'])} (prior {_fmt(entry['wall_id_prior_acc'])}), along-wall error "
                  f"{_fmt(entry['along_wall_err_m'])} m (mean {_fmt(entry['along_wall_mean_err_m'])}), door attention "
-                 f"x{_fmt(entry['door_attention_ratio'])}, corrected door F1 {_fmt(entry['corr_door_f1@0.25'])}")
+                 f"x{_fmt(entry['door_attention_ratio'])}, door count acc {_fmt(entry['door_count_acc'])} (prior "
+                 f"{_fmt(entry['door_count_prior_acc'])}), corrected door F1 {_fmt(entry['corr_door_f1@0.25'])}")
 
     def on_train_begin(self, args, state, control, model=None, **kwargs):
         if state.global_step == 0:

@@ -133,7 +133,7 @@ CALIBRATION_COLUMNS: Tuple[Tuple[str, str, int], ...] = (
     ("wall_id_acc", "wall-id acc", 3), ("wall_id_prior_acc", "prior", 3), ("along_wall_err_m", "along-wall err (m)", 2),
     ("along_wall_mean_err_m", "mean baseline (m)", 2), ("door_attention_ratio", "door attention (x uniform)", 2),
     ("door_f1@0.25", "Door F1@.25", 3), ("corr_door_f1@0.25", "Door F1c@.25", 3), ("corr_wall_f1@0.25", "Wall F1c@.25", 3),
-    ("extent_corr", "extent r", 2),
+    ("extent_corr", "extent r", 2), ("door_count_acc", "door count acc", 2), ("door_count_prior_acc", "prior", 2),
 )
 
 
@@ -150,7 +150,9 @@ def calibration_section(bench: Mapping[str, Any]) -> List[str]:
              "always answering the training doors' most common id. Along-wall error: the door position decoded "
              "given the true answer up to its wall id, against the training doors' mean position along their wall. "
              "Door attention: attention from door-line positions to point tokens holding door points, relative to "
-             "their share of the point tokens (1: uniform).", ""]
+             "their share of the point tokens (1: uniform). Door count: decoded number of doors equal to the truth, "
+             "beside always answering the training scenes' most common count (a target an averaging reader can get).",
+             ""]
     for name, arm in (cal.get("arms") or {}).items():
         curve = arm.get("curve") or []
         lines += [f"**`{name}`** ({arm.get('label', name)}; {arm.get('train_time_s', 0) / 60:.0f} min)", "",
