@@ -17,21 +17,33 @@ columns, so SpatialLM rows ``[grid(3), xyz(3), rgb(3)]`` become ``[grid(3), xyz(
 
 from __future__ import annotations
 
-from typing import Union
+import sys
+from typing import TYPE_CHECKING, Any, Union
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
 
 OTHER, FURNITURE, WALL, OPENING = 0, 1, 2, 3
 GROUP_NAMES = ("other", "furniture", "wall", "opening")
 FOREGROUND_NAMES = ("furniture", "wall", "opening")
 NUM_CODE_CHANNELS = 3
 
-ArrayLike = Union[np.ndarray, torch.Tensor]
+ArrayLike = Union[np.ndarray, "torch.Tensor"]
 
 
-def _is_torch(x: ArrayLike) -> bool:
-    return isinstance(x, torch.Tensor)
+def _is_torch(x: Any) -> bool:
+    """Whether ``x`` is a torch tensor (without importing torch: a tensor exists only once torch is imported, so
+    ``spatiallm-rgbb colorize --help`` and the numpy-only data tools stay free of the torch import)."""
+    torch_module = sys.modules.get("torch")
+    return torch_module is not None and isinstance(x, torch_module.Tensor)
+
+
+def _torch():
+    import torch
+
+    return torch
 
 
 def groups_to_codes(groups: ArrayLike, intensity: float = 1.0) -> ArrayLike:
@@ -47,6 +59,7 @@ def groups_to_codes(groups: ArrayLike, intensity: float = 1.0) -> ArrayLike:
     if not 0.0 < float(intensity) <= 1.0:
         raise ValueError(f"intensity must be in (0, 1], got {intensity}")
     if _is_torch(groups):
+        torch = _torch()
         g = groups.long()
         if g.ndim != 1:
             raise ValueError(f"groups must have shape (N,), got {tuple(groups.shape)}")
@@ -86,6 +99,7 @@ def codes_to_groups(codes: ArrayLike) -> ArrayLike:
     """
     validate_codes(codes)
     if _is_torch(codes):
+        torch = _torch()
         active = codes > 0
         return torch.where(active.any(dim=1), active.float().argmax(dim=1) + 1, torch.zeros_like(active[:, 0], dtype=torch.long))
     c = np.asarray(codes)
@@ -103,6 +117,7 @@ def code_violations(codes: ArrayLike) -> dict:
         dict with integer counts ``nan``, ``negative``, ``above_one``, ``multi_channel``.
     """
     if _is_torch(codes):
+        torch = _torch()
         c = codes.detach()
         nan = torch.isnan(c).any(dim=1)
         cz = torch.nan_to_num(c, nan=0.0)
@@ -123,7 +138,7 @@ def code_violations(codes: ArrayLike) -> dict:
     }
 
 
-def codes_are_valid(codes: torch.Tensor) -> bool:
+def codes_are_valid(codes: "torch.Tensor") -> bool:
     """One fused check (a single host sync) that every (N, 3) row is black or one channel in (0, 1]."""
     nonzero = codes != 0  # NaN != 0 is True, so NaN rows fail the range test below
     in_range = (codes >= 0) & (codes <= 1)
@@ -176,6 +191,7 @@ def append_codes(point_clouds: ArrayLike, codes: ArrayLike) -> ArrayLike:
             f"expected codes of shape {tuple(point_clouds.shape[:-1]) + (3,)}"
         )
     if _is_torch(point_clouds):
+        torch = _torch()
         c = codes if _is_torch(codes) else torch.as_tensor(np.asarray(codes))
         c = c.to(device=point_clouds.device, dtype=point_clouds.dtype)
         pad = torch.isnan(point_clouds).any(dim=-1, keepdim=True)

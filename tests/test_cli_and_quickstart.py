@@ -56,6 +56,17 @@ def test_help_does_not_import_torch_heavy_command_modules():
     assert out.strip() == "[]"
 
 
+@pytest.mark.parametrize("name", ["colorize", "infer", "bench", "synth", "visualize", "eval"])
+def test_a_commands_help_does_not_import_torch(name):
+    """A command's ``--help`` imports its parser only: no torch / transformers (seconds on a busy machine)."""
+    code = (f"import sys, spatiallm_rgbb.cli as c\ntry:\n    c.main([{name!r}, '--help'])\nexcept SystemExit as e:\n"
+            "    assert e.code == 0, e.code\n"
+            "print(sorted(m for m in ('torch', 'transformers') if m in sys.modules), file=sys.stderr)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.startswith(f"usage: spatiallm-rgbb {name}") and run.stderr.strip().endswith("[]"), run.stderr
+
+
 def test_a_missing_command_module_is_an_error_not_skipped(capsys):
     ghost = cli.Command("ghost", "spatiallm_rgbb.no_such_module", "a command whose module is not installed")
     with pytest.raises(cli.CommandImportError, match="ghost.*spatiallm_rgbb.no_such_module"):

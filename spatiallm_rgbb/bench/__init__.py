@@ -12,9 +12,19 @@ Modules: :mod:`.variants` (what each row changes), :mod:`.naive_fusion` (the pos
 :mod:`.metrics` (the columns), :mod:`.report` (tables, plots, seed-spread checks), :mod:`.command` (the CLI).
 """
 
-from .config import BenchConfig
-from .naive_fusion import NaiveFusion, attach_naive_fusion
-from .variants import VARIANTS, Control, Variant, default_controls, get_variants
+from typing import TYPE_CHECKING
+
+from ..lazy_exports import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(__name__, {
+    "BenchConfig": ".config", "NaiveFusion": ".naive_fusion", "attach_naive_fusion": ".naive_fusion",
+    **{n: ".variants" for n in ("VARIANTS", "Control", "Variant", "default_controls", "get_variants")},
+})
+
+if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
+    from .config import BenchConfig
+    from .naive_fusion import NaiveFusion, attach_naive_fusion
+    from .variants import VARIANTS, Control, Variant, default_controls, get_variants
 
 
 def run_bench(cfg, log=print, report=True, command=None):

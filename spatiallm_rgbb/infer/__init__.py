@@ -13,12 +13,28 @@ Python: :func:`load_model`, :func:`scene_groups`, :func:`prepare_point_cloud`, :
 :func:`prediction_to_layout`, :func:`predict_layout`.
 """
 
-from ..data.sources import SOURCE_KINDS, SemanticSource, lifted_groups, scene_groups, target_groups
-from ..layout.decode import decode_layout, prediction_to_layout
-from ..models.registration import HostRegistrationError, register_reference_host
-from .command import add_arguments, main, register, run
-from .loading import find_host, is_wrapped_model, load_model, num_bins_of, resolve_device, resolve_dtype
-from .scene import PreparedScene, SceneResult, generate_layout_text, predict_layout, prepare_point_cloud
+from typing import TYPE_CHECKING
+
+from ..lazy_exports import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(__name__, {
+    **{n: "..data.sources" for n in ("SOURCE_KINDS", "SemanticSource", "lifted_groups", "scene_groups", "target_groups")},
+    "decode_layout": "..layout.decode", "prediction_to_layout": "..layout.decode",
+    "HostRegistrationError": "..models.errors", "register_reference_host": "..models.registration",
+    **{n: ".command" for n in ("add_arguments", "main", "register", "run")},
+    **{n: ".loading" for n in ("find_host", "is_wrapped_model", "load_model", "num_bins_of", "resolve_device",
+                               "resolve_dtype")},
+    **{n: ".scene" for n in ("PreparedScene", "SceneResult", "generate_layout_text", "predict_layout",
+                             "prepare_point_cloud")},
+})
+
+if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
+    from ..data.sources import SOURCE_KINDS, SemanticSource, lifted_groups, scene_groups, target_groups
+    from ..layout.decode import decode_layout, prediction_to_layout
+    from ..models.registration import HostRegistrationError, register_reference_host
+    from .command import add_arguments, main, register, run
+    from .loading import find_host, is_wrapped_model, load_model, num_bins_of, resolve_device, resolve_dtype
+    from .scene import PreparedScene, SceneResult, generate_layout_text, predict_layout, prepare_point_cloud
 
 __all__ = [
     "HostRegistrationError",

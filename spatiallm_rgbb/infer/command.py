@@ -26,15 +26,13 @@ import sys
 from dataclasses import dataclass
 from typing import List, Optional, Sequence, Tuple
 
-from .. import compat
 from ..atomic_io import atomic_write_text
 from ..data.groups import parse_precedence
 from ..data.preprocess import grid_size_for
 from ..data.oracle import DEFAULT_BOX_MARGIN
 from ..data.sources import SOURCE_KINDS, SemanticSource, scene_groups, source_file_for
 from ..layout.categories import ARKITSCENES_17, SPATIALLM_59
-from ..models.registration import HostRegistrationError
-from . import loading, scene
+from ..models.errors import HostRegistrationError
 
 PROG = "spatiallm-rgbb infer"
 DEFAULT_MODEL = "manycore-research/SpatialLM-Llama-1B"  # SpatialLM's inference.py default
@@ -131,6 +129,8 @@ def read_code_template(path: str, model_path: str) -> str:
                 return f.read()
     if path != DEFAULT_CODE_TEMPLATE:
         raise FileNotFoundError(f"--code_template_file {path}: no such file")
+    from . import loading  # deferred: torch / transformers only when a command runs
+
     loading._note(f"warning: no {DEFAULT_CODE_TEMPLATE} in the working folder or the model: the prompt carries no "
                   "reference code (SpatialLM models expect their code_template.txt; pass -t)")
     return ""
@@ -170,6 +170,7 @@ def plan(args: argparse.Namespace) -> List[Job]:
 def run_scene(job: Job, model, tokenizer, args: argparse.Namespace, precedence, code_template: str) -> str:
     """Read, colour, predict and write one scene; returns the summary line."""
     from ..data.ply import read_point_cloud
+    from . import loading, scene  # deferred: torch / transformers only when a command runs
 
     num_bins = loading.num_bins_of(model)
     cloud = read_point_cloud(
@@ -207,6 +208,9 @@ def run(args: argparse.Namespace) -> int:
         ``error:`` line on stderr, at the end), 130 on Ctrl-C.
     """
     from tqdm import tqdm
+
+    from .. import compat  # deferred: torch / transformers only when a command runs
+    from . import loading
 
     done = 0
     session = None

@@ -22,6 +22,7 @@ from typing import Any, Dict, Optional, Union
 
 from transformers import AutoConfig, AutoModelForCausalLM, PretrainedConfig
 
+from .errors import HostRegistrationError
 from .host import SpatialLMLikeConfig, SpatialLMLikeForCausalLM
 
 PathLike = Union[str, os.PathLike]
@@ -36,9 +37,6 @@ _INSTALL_HINTS: Dict[str, str] = {
     "spatiallm": "install SpatialLM (git clone https://github.com/manycore-research/SpatialLM && pip install -e SpatialLM)",
 }
 
-
-class HostRegistrationError(ImportError):
-    """The host's ``model_type`` is not registered with transformers and no package could register it."""
 
 
 def register_reference_host() -> None:
