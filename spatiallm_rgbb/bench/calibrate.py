@@ -27,7 +27,8 @@ without the evaluations):
 
 Everything is written under ``calibration/<variant>/``: ``curve.json`` (one entry per evaluated step, appended as it
 goes), the last Trainer checkpoint (``trainer/checkpoint-<step>``: an interrupted run resumes from it) and the
-decoded layouts of each evaluation (``step<k>/pred``). ``calibration.json`` gathers the arms.
+decoded layouts of each evaluation (``step<k>/pred``), ``progress.txt`` (step, loss, seconds: to watch a run).
+``calibration.json`` gathers the arms.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from transformers.trainer_callback import PrinterCallback
 
 from ..data.dataset import training_layout_text
 from ..layout import Layout
+from ..train.checkpoint import allow_numpy_rng_state
 from .config import BenchConfig
 from .decode import decode_to_layout, default_max_new_tokens, generate_layouts
 from .evaluate import evaluate_predictions, extent_correlation, other_scene_nll, teacher_forced_nll
@@ -58,6 +60,7 @@ from .io import write_json
 from .prepare import (HOST_COLUMNS, BenchCollator, data_dir_of, gt_dir_of, load_tokenizer, make_dataset,
                       scene_offset, split_records)
 from .probe import TokenCapture, voxel_targets
+from .train import ProgressFile
 from .variants import Variant, get_variants
 
 CURVE_FILE = "curve.json"
@@ -400,10 +403,13 @@ def run_arm(cfg: BenchConfig, variant_name: str, log: Log = print) -> Dict[str, 
         work / CURVE_FILE, cfg.calibration_every, lambda s: log(f"[{variant_name}] {s}"))
     trainer = Trainer(model=model, args=_training_args(cfg, work), train_dataset=train_ds,
                       data_collator=BenchCollator(tokenizer.pad_token_id, keep_code=variant.uses_code),
-                      callbacks=[callback])
+                      callbacks=[callback, ProgressFile(work / "progress.txt")])
     trainer.remove_callback(PrinterCallback)
     t0 = time.perf_counter()
-    trainer.train(resume_from_checkpoint=_last_checkpoint(work))
+    resume = _last_checkpoint(work)
+    if resume is not None:
+        allow_numpy_rng_state()  # transformers 4.46 + torch >= 2.6 cannot read its own RNG-state file otherwise
+    trainer.train(resume_from_checkpoint=resume)
     result = {"variant": variant_name, "label": variant.label, "curve": sorted(callback.curve, key=lambda e: e["step"]),
               "priors": priors, "train_time_s": time.perf_counter() - t0, "steps": cfg.calibration_steps,
               "fingerprint": cfg.calibration_fingerprint(),
