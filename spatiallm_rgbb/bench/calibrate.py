@@ -57,8 +57,7 @@ from .evaluate import evaluate_predictions, extent_correlation, other_scene_nll,
 from .gate import decoded_extents
 from .hosts import build_variant_model
 from .io import write_json
-from .prepare import (HOST_COLUMNS, BenchCollator, data_dir_of, gt_dir_of, load_tokenizer, make_dataset,
-                      scene_offset, split_records)
+from .prepare import HOST_COLUMNS, BenchCollator, gt_dir_of, load_task_data, scene_offset
 from .probe import TokenCapture, voxel_targets
 from .train import ProgressFile
 from .variants import Variant, get_variants
@@ -389,13 +388,9 @@ def run_arm(cfg: BenchConfig, variant_name: str, log: Log = print) -> Dict[str, 
         shutil.rmtree(work)  # an unfinished run of another configuration
         work.mkdir(parents=True)
     stamp.write_text(cfg.calibration_fingerprint() + "\n")
-    tokenizer = load_tokenizer(Path(cfg.out_dir))
-    root = data_dir_of(cfg)
-    train_recs = split_records(root, "train", cfg.max_train_scenes, cfg)
-    test_recs = split_records(root, "test", cfg.max_test_scenes, cfg)
-    train_ds = make_dataset(variant, train_recs, tokenizer, cfg, "train")
-    test_ds = make_dataset(variant, test_recs, tokenizer, cfg, "test")
-    priors = training_door_priors(train_recs, cfg)
+    data = load_task_data(cfg, variant, preload=False)
+    tokenizer, train_ds, test_ds, test_recs = data.tokenizer, data.train_ds, data.test_ds, data.test_recs
+    priors = training_door_priors(data.train_recs, cfg)
     max_new = default_max_new_tokens([train_ds, test_ds], cfg)
     model = build_variant_model(variant, tokenizer, dataclasses.replace(cfg, pretrain_steps=0), cfg.pretrain_seed)
     callback = CalibrationCallback(

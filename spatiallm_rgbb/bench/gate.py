@@ -26,7 +26,7 @@ from .decode import default_max_new_tokens, generate_layouts
 from .evaluate import evaluate_predictions, extent_correlation, room_extent
 from .hosts import build_host, load_pretrained
 from .io import write_json
-from .prepare import data_dir_of, gt_dir_of, load_tokenizer, make_dataset, split_records
+from .prepare import load_task_data
 from .variants import get_variants
 from ..layout import Layout
 
@@ -63,20 +63,15 @@ def run_gate(cfg: BenchConfig, pretrained: Mapping[str, Any], floors: Sequence[M
     if done is not None:
         return done
     torch.set_num_threads(int(cfg.threads))
-    raw = get_variants(["raw"])[0]
-    tokenizer = load_tokenizer(Path(cfg.out_dir))
-    root = data_dir_of(cfg)
-    train_recs = split_records(root, "train", cfg.max_train_scenes, cfg)
-    test_recs = split_records(root, "test", cfg.max_test_scenes, cfg)
-    test_ds = make_dataset(raw, test_recs, tokenizer, cfg, "test")
-    train_ds = make_dataset(raw, train_recs, tokenizer, cfg, "train")
+    data = load_task_data(cfg, get_variants(["raw"])[0], preload=False)
+    tokenizer, test_recs, test_ds = data.tokenizer, data.test_recs, data.test_ds
     model = build_host("sonata", tokenizer, cfg, cfg.pretrain_seed)
     if cfg.pretrain_steps > 0:
         load_pretrained(model, cfg, "sonata")
     out = Path(cfg.out_dir) / "reference" / "gate"
-    max_new = default_max_new_tokens([train_ds, test_ds], cfg)
+    max_new = default_max_new_tokens([data.train_ds, test_ds], cfg)
     gen = generate_layouts(model, test_ds, test_recs, tokenizer, cfg, out, False, max_new)
-    summary, full = evaluate_predictions(Path(cfg.out_dir) / "test_metadata.csv", gt_dir_of(cfg), out / "pred")
+    summary, full = evaluate_predictions(data.meta_csv, data.gt_dir, out / "pred")
     write_json(out / "eval.json", full)
     ext = extent_correlation(decoded_extents(out / "pred", test_recs))
     res = pretrained.get("sonata") or {}

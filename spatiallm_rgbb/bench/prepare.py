@@ -17,7 +17,8 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Callable, List, Optional, Sequence
+from dataclasses import dataclass
+from typing import Any, Callable, List, Optional, Sequence
 
 import numpy as np
 from transformers import PreTrainedTokenizerFast
@@ -193,6 +194,38 @@ class BenchCollator:
         return batch
 
 
+# ============================================================================================== one variant's data
+@dataclass
+class TaskData:
+    """What every condition of a task reads: the records, datasets, tokenizer and evaluation paths."""
+
+    tokenizer: Any
+    train_recs: list
+    test_recs: list
+    train_ds: Any
+    test_ds: Any
+    meta_csv: Path
+    gt_dir: Path
+    prep_s: float
+
+
+def load_task_data(cfg: BenchConfig, variant: Variant, preload: bool = True) -> TaskData:
+    """Tokenizer, records and datasets of ``variant`` on the benchmark's train / test split; with ``preload``
+    every sample is preprocessed now (once, outside any timed training; ``prep_s`` says how long)."""
+    root = data_dir_of(cfg)
+    tokenizer = load_tokenizer(Path(cfg.out_dir))
+    train_recs = split_records(root, "train", cfg.max_train_scenes, cfg)
+    test_recs = split_records(root, "test", cfg.max_test_scenes, cfg)
+    train_ds = make_dataset(variant, train_recs, tokenizer, cfg, "train")
+    test_ds = make_dataset(variant, test_recs, tokenizer, cfg, "test")
+    t0 = time.perf_counter()
+    for ds in (train_ds, test_ds) if preload else ():
+        for i in range(len(ds)):
+            ds[i]
+    return TaskData(tokenizer, train_recs, test_recs, train_ds, test_ds, Path(cfg.out_dir) / "test_metadata.csv",
+                    gt_dir_of(cfg), time.perf_counter() - t0)
+
+
 # ============================================================================================== tokenizer
 def load_tokenizer(out_dir: Path) -> PreTrainedTokenizerFast:
     """The layout tokenizer saved by :func:`prepare_tokenizer` (with the ChatML template)."""
@@ -217,7 +250,7 @@ def scene_offset(record: SceneRecord) -> np.ndarray:
 
 
 __all__: List[str] = [
-    "HOST_COLUMNS", "TARGETS", "BenchCollator", "data_dir_of", "gt_dir_of", "load_tokenizer", "make_dataset",
+    "HOST_COLUMNS", "TARGETS", "BenchCollator", "TaskData", "load_task_data", "data_dir_of", "gt_dir_of", "load_tokenizer", "make_dataset",
     "perturb_control", "prepare_data", "prepare_tokenizer", "random_code_control", "scene_config", "scene_offset",
     "split_records", "target_layout", "write_split_metadata",
 ]

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +21,7 @@ from .decode import default_max_new_tokens, generate_layouts
 from .evaluate import evaluate_predictions, other_scene_nll, teacher_forced_nll
 from .hosts import build_variant_model, parameter_counts, pretrain_dir
 from .io import write_json
-from .prepare import BenchCollator, data_dir_of, gt_dir_of, load_tokenizer, make_dataset, split_records
+from .prepare import BenchCollator, TaskData, load_task_data, make_dataset
 from .train import fmt, pretrain_host, train_model
 from .variants import Control, Variant, default_controls, get_variants
 
@@ -58,36 +57,6 @@ def load_finished(cfg: BenchConfig, task: Task) -> Optional[Dict[str, Any]]:
         return None
     data = json.loads(path.read_text())
     return data if data.get("fingerprint") == cfg.fingerprint() and data.get("status") == "ok" else None
-
-
-@dataclass
-class TaskData:
-    """What every condition of a task reads: the records, datasets, tokenizer and evaluation paths."""
-
-    tokenizer: Any
-    train_recs: list
-    test_recs: list
-    train_ds: Any
-    test_ds: Any
-    meta_csv: Path
-    gt_dir: Path
-    prep_s: float
-
-
-def load_task_data(cfg: BenchConfig, variant: Variant) -> TaskData:
-    """Tokenizer, records and datasets of ``variant`` (preprocessed once, outside the timed training)."""
-    root = data_dir_of(cfg)
-    tokenizer = load_tokenizer(Path(cfg.out_dir))
-    train_recs = split_records(root, "train", cfg.max_train_scenes, cfg)
-    test_recs = split_records(root, "test", cfg.max_test_scenes, cfg)
-    train_ds = make_dataset(variant, train_recs, tokenizer, cfg, "train")
-    test_ds = make_dataset(variant, test_recs, tokenizer, cfg, "test")
-    t0 = time.perf_counter()
-    for ds in (train_ds, test_ds):
-        for i in range(len(ds)):
-            ds[i]
-    return TaskData(tokenizer, train_recs, test_recs, train_ds, test_ds, Path(cfg.out_dir) / "test_metadata.csv",
-                    gt_dir_of(cfg), time.perf_counter() - t0)
 
 
 def evaluate_condition(model, variant: Variant, data: TaskData, cfg: BenchConfig, out: Path, name: str,

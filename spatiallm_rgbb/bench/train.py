@@ -21,7 +21,7 @@ from .config import BenchConfig
 from .evaluate import other_scene_nll, teacher_forced_nll
 from .hosts import PRETRAIN_RESULT, PRETRAIN_WEIGHTS, build_host, pretrain_dir
 from .io import write_json
-from .prepare import BenchCollator, data_dir_of, load_tokenizer, make_dataset, split_records
+from .prepare import BenchCollator, load_task_data
 from .variants import get_variants
 
 Log = Callable[[str], None]
@@ -118,13 +118,8 @@ def pretrain_host(cfg: BenchConfig, backbone: str, log: Log = print) -> Dict[str
     torch.set_num_threads(int(cfg.threads))
     out = pretrain_dir(cfg, backbone)
     out.mkdir(parents=True, exist_ok=True)
-    raw = get_variants(["raw" if backbone == "sonata" else "utonia_raw"])[0]
-    root = data_dir_of(cfg)
-    tokenizer = load_tokenizer(Path(cfg.out_dir))
-    train_recs = split_records(root, "train", cfg.max_train_scenes, cfg)
-    test_recs = split_records(root, "test", cfg.max_test_scenes, cfg)
-    train_ds = make_dataset(raw, train_recs, tokenizer, cfg, "train")
-    test_ds = make_dataset(raw, test_recs, tokenizer, cfg, "test")
+    data = load_task_data(cfg, get_variants(["raw" if backbone == "sonata" else "utonia_raw"])[0], preload=False)
+    tokenizer, train_ds, test_ds, test_recs = data.tokenizer, data.train_ds, data.test_ds, data.test_recs
     model = build_host(backbone, tokenizer, cfg, cfg.pretrain_seed)
     model.train()
     schedule = dataclasses.replace(cfg, steps=cfg.pretrain_steps, learning_rate=cfg.pretrain_learning_rate)
