@@ -100,6 +100,13 @@ def test_calibration_resumes_after_an_interruption_and_is_reported(tmp_path, mon
     first = json.loads((arm / "curve.json").read_text())
     assert [e["step"] for e in first] == [0, 1]
     assert (arm / "trainer" / "checkpoint-1").is_dir() and not (arm / "calibration.json").exists()
+    assert calibrate.load_calibration(cfg) is None  # not finished
+    partial = calibrate.load_calibration(cfg, partial=True)
+    assert partial["arms"]["raw"]["finished"] is False and [e["step"] for e in partial["arms"]["raw"]["curve"]] == [0, 1]
+    from spatiallm_rgbb.bench.run import rebuild_report
+
+    rebuild_report(cfg)  # --report_only shows what an unfinished run has so far
+    assert "UNFINISHED: evaluated up to step 1 of 2" in (tmp_path / "bench" / "results.md").read_text()
 
     monkeypatch.setattr(calibrate, "evaluate_step", real)
     bench = run_bench(cfg, log=lambda s: None)

@@ -437,10 +437,31 @@ def run_calibration(cfg: BenchConfig, log: Log = print) -> Dict[str, Any]:
     return bench
 
 
-def load_calibration(cfg: BenchConfig) -> Optional[Dict[str, Any]]:
-    """The finished calibration of this config, or None."""
+def load_calibration(cfg: BenchConfig, partial: bool = False) -> Optional[Dict[str, Any]]:
+    """The finished calibration of this config, or None. With ``partial``, an unfinished one too: each arm's
+    evaluations so far (``curve.json`` of a run of this config), marked ``"finished": False`` (what
+    ``--report_only`` shows while a run goes on, or after it was stopped)."""
     path = Path(cfg.out_dir) / "calibration" / RESULT_FILE
-    if not path.is_file():
+    if path.is_file():
+        data = json.loads(path.read_text())
+        if data.get("fingerprint") == cfg.calibration_fingerprint():
+            return data
+    if not partial:
         return None
-    data = json.loads(path.read_text())
-    return data if data.get("fingerprint") == cfg.calibration_fingerprint() else None
+    arms: Dict[str, Any] = {}
+    for name in cfg.calibration_variants:
+        work = calibration_dir(cfg, name)
+        stamp, curve = work / "fingerprint.txt", work / CURVE_FILE
+        if (work / RESULT_FILE).is_file():
+            done = json.loads((work / RESULT_FILE).read_text())
+            if done.get("fingerprint") == cfg.calibration_fingerprint():
+                arms[name] = {**done, "finished": True}
+                continue
+        if stamp.is_file() and stamp.read_text().strip() == cfg.calibration_fingerprint() and curve.is_file():
+            variant = get_variants([name])[0]
+            arms[name] = {"variant": name, "label": variant.label, "finished": False, "steps": cfg.calibration_steps,
+                          "curve": sorted(json.loads(curve.read_text()), key=lambda e: e["step"])}
+    if not arms:
+        return None
+    return {"arms": arms, "steps": cfg.calibration_steps, "every": cfg.calibration_every,
+            "fingerprint": cfg.calibration_fingerprint(), "finished": False}

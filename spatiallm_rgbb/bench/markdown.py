@@ -155,7 +155,12 @@ def calibration_section(bench: Mapping[str, Any]) -> List[str]:
              ""]
     for name, arm in (cal.get("arms") or {}).items():
         curve = arm.get("curve") or []
-        lines += [f"**`{name}`** ({arm.get('label', name)}; {arm.get('train_time_s', 0) / 60:.0f} min)", "",
+        if arm.get("finished", True):
+            state = f"{arm.get('train_time_s', 0) / 60:.0f} min"
+        else:
+            state = (f"UNFINISHED: evaluated up to step {curve[-1]['step'] if curve else 0} of {cal.get('steps')}; "
+                     "the run was stopped or is still going")
+        lines += [f"**`{name}`** ({arm.get('label', name)}; {state})", "",
                   "| " + " | ".join(c[1] for c in CALIBRATION_COLUMNS) + " |",
                   "|" + "---|" * len(CALIBRATION_COLUMNS)]
         for e in curve:

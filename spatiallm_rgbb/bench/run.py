@@ -171,7 +171,7 @@ def rebuild_report(cfg: BenchConfig, command: Optional[str] = None) -> Dict[str,
     tasks = [r for r in (load_finished(cfg, t) for t in plan_tasks(cfg)) if r is not None]
     gate = load_gate(cfg)
     probe = load_probe(cfg)
-    calibration = load_calibration(cfg)
+    calibration = load_calibration(cfg, partial=True)
     if not tasks and gate is None and probe is None and calibration is None:
         raise FileNotFoundError(f"no finished task, gate, probe or calibration under {out} matches this configuration "
                                 f"(fingerprint {cfg.fingerprint()})")
