@@ -77,15 +77,8 @@ def _header(bench: Mapping[str, Any], command: Optional[str]) -> List[str]:
         f"`{cfg['llm_overrides']}`, point encoder overrides `{cfg.get('point_overrides') or {}}`, scene overrides "
         f"`{cfg.get('scene_overrides') or {}}`, answer target `{cfg.get('target', 'all')}`, num_bins {cfg['num_bins']} "
         f"(grid and layout bins {32 / cfg['num_bins']:.3f} m). "
-        + (f"Pretraining (stand-in for a released checkpoint): the raw-input host of each encoder trained "
-           f"{cfg['pretrain_steps']} steps (lr {cfg['pretrain_learning_rate']:g}, seed {cfg['pretrain_seed']}) once; every "
-           "variant of that encoder starts from it and then trains as below. "
-           if cfg.get("pretrain_steps") else "No pretraining: every variant trains its host from random weights. ")
-        + f"Training: stock `transformers.Trainer`, {cfg['steps']} steps x batch {cfg['batch_size']}, AdamW lr "
-        f"{cfg['learning_rate']:g} cosine, warmup {cfg['warmup_steps']}, identical for every variant; seeds "
-        f"{list(cfg['seeds'])} (multi-seed rows) / {cfg['seeds'][0]} (single-seed rows). Decoding: greedy, one scene "
-        f"per `generate` call. Plugin config: package defaults `RGBBConfig()` plus `{cfg['base_rgbb'] or {}}` for every "
-        f"wrapped variant, only the listed term switched off in the ablations. Cells: mean ± sample std over seeds.",
+        + (_training_sentence(cfg) if any(t.get("status") == "ok" for t in bench.get("tasks") or [])
+           or not bench.get("calibration") else _calibration_sentence(cfg)),
         "",
     ]
     ref = bench.get("reference", {}).get("gt_quantized")
@@ -94,6 +87,30 @@ def _header(bench: Mapping[str, Any], command: Optional[str]) -> List[str]:
                   f"{_f(ref.get('layout_f1@0.25'))} / @.5 {_f(ref.get('layout_f1@0.5'))}, box F1@.25 "
                   f"{_f(ref.get('box_f1@0.25'))} at num_bins {cfg['num_bins']} (answer target `{cfg.get('target', 'all')}`).", ""]
     return lines
+
+
+def _training_sentence(cfg: Mapping[str, Any]) -> str:
+    """How the variants were pretrained / trained / decoded (the header of a run with variant tasks)."""
+    return ((f"Pretraining (stand-in for a released checkpoint): the raw-input host of each encoder trained "
+             f"{cfg['pretrain_steps']} steps (lr {cfg['pretrain_learning_rate']:g}, seed {cfg['pretrain_seed']}) once; "
+             "every variant of that encoder starts from it and then trains as below. "
+             if cfg.get("pretrain_steps") else "No pretraining: every variant trains its host from random weights. ")
+            + f"Training: stock `transformers.Trainer`, {cfg['steps']} steps x batch {cfg['batch_size']}, AdamW lr "
+            f"{cfg['learning_rate']:g} cosine, warmup {cfg['warmup_steps']}, identical for every variant; seeds "
+            f"{list(cfg['seeds'])} (multi-seed rows) / {cfg['seeds'][0]} (single-seed rows). Decoding: greedy, one "
+            f"scene per `generate` call. Plugin config: package defaults `RGBBConfig()` plus `{cfg['base_rgbb'] or {}}` "
+            "for every wrapped variant, only the listed term switched off in the ablations. Cells: mean ± sample std "
+            "over seeds.")
+
+
+def _calibration_sentence(cfg: Mapping[str, Any]) -> str:
+    """How the calibration arms were trained (the header of a calibration-only run)."""
+    return (f"Calibration only (no variant tasks): each arm ({', '.join(f'`{v}`' for v in cfg['calibration_variants'])}) "
+            f"trains the host from the same random weights (seed {cfg['pretrain_seed']}) with the stock "
+            f"`transformers.Trainer`, {cfg['calibration_steps']} steps x batch {cfg['batch_size']}, AdamW lr "
+            f"{cfg['pretrain_learning_rate']:g} cosine, warmup {cfg['warmup_steps']}; evaluated every "
+            f"{cfg['calibration_every']} steps with greedy decoding. Plugin config: package defaults `RGBBConfig()` "
+            f"plus `{cfg['base_rgbb'] or {}}` and the arm's own overrides. Single seed.")
 
 
 def gate_section(bench: Mapping[str, Any]) -> List[str]:
