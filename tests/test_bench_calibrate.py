@@ -129,6 +129,7 @@ def test_calibration_resumes_after_an_interruption_and_is_reported(tmp_path, mon
     assert set(data["calibration"]["arms"]) == {"raw", "rgbb_noshift"}
     md = (tmp_path / "bench" / "results.md").read_text()
     assert "## Calibration" in md and "wall-id acc" in md and "calibration.png" in md
+    assert "Calibration only (no variant tasks)" in md and "2 steps x batch 2" in md  # the header says how it trained
     assert (tmp_path / "bench" / "plots" / "calibration.png").is_file()
     assert data["gate"] is None  # no pretraining and no variants: nothing for the gate to check
 
