@@ -74,11 +74,13 @@ class DoorLine:
     """One true door line of a test scene, located in the answer's tokens.
 
     ``id_tokens``: answer-token indices of the wall-id digits; ``comma_token``: index of the comma after them;
-    ``wall``: index of its wall in the layout; ``along_m`` / ``length_m``: the door centre's position along that
-    wall from its start point and the wall's length (metres)."""
+    ``line_tokens``: indices of every token of the line (its newline included); ``wall``: index of its wall in the
+    layout; ``along_m`` / ``length_m``: the door centre's position along that wall from its start point and the
+    wall's length (metres)."""
 
     id_tokens: List[int]
     comma_token: int
+    line_tokens: List[int]
     wall: int
     along_m: float
     length_m: float
@@ -102,10 +104,11 @@ def door_lines(tokenizer, answer: str, layout: Layout) -> List[DoorLine]:
             id_chars = range(pos + m.start(1), pos + m.end(1))
             ids = [i for i, s in enumerate(starts) if s in id_chars]
             comma = next(i for i, s in enumerate(starts) if s == pos + m.end(1))
+            tokens = [i for i, s in enumerate(starts) if pos <= s <= pos + len(line)]
             door = layout.doors[k]
             wall = layout.wall_of(door)
             along, length = _along(wall, door.position_x, door.position_y)
-            out.append(DoorLine(ids, comma, layout.walls.index(wall), along, length))
+            out.append(DoorLine(ids, comma, tokens, layout.walls.index(wall), along, length))
             k += 1
         pos += len(line) + 1
     return out
@@ -201,7 +204,7 @@ def door_reading(model, dataset, records: Sequence, tokenizer, cfg: BenchConfig,
                 hits += int(all(int(pred[j]) == int(target[j]) for j in line.id_tokens))
                 prior_hits += int(line.wall == priors["wall_id"])
             ratio = _door_attention_ratio(model, capture, out.attentions, clouds, loaded, cfg, n_seq, a,
-                                          [j for line in lines for j in _line_tokens(line, answer, tokenizer)])
+                                          [j for line in lines for j in line.line_tokens])
             if ratio is not None:
                 ratios.append(ratio)
             for line in lines:
@@ -216,17 +219,6 @@ def door_reading(model, dataset, records: Sequence, tokenizer, cfg: BenchConfig,
             "along_wall_err_m": float(np.mean(errors)) if n else None,
             "along_wall_mean_err_m": float(np.mean(mean_errors)) if n else None,
             "door_attention_ratio": float(np.mean(ratios)) if ratios else None, "doors": n}
-
-
-def _line_tokens(line: DoorLine, answer: str, tokenizer) -> List[int]:
-    """Answer-token indices of the whole door line (from its id tokens back to the line start and on to its end)."""
-    enc = tokenizer(answer, add_special_tokens=False, return_offsets_mapping=True)
-    starts = [s for s, _ in enc["offset_mapping"]]
-    first = line.id_tokens[0]
-    begin = answer.rfind("\n", 0, starts[first]) + 1
-    end = answer.find("\n", starts[first])
-    end = len(answer) if end < 0 else end
-    return [j for j, s in enumerate(starts) if begin <= s <= end]
 
 
 def _door_attention_ratio(model, capture: TokenCapture, attentions, clouds: torch.Tensor, loaded, cfg: BenchConfig,

@@ -17,7 +17,6 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from dataclasses import dataclass
 from typing import Any, Callable, List, Optional, Sequence
 
 import numpy as np
@@ -195,7 +194,7 @@ class BenchCollator:
 
 
 # ============================================================================================== one variant's data
-@dataclass
+@dataclasses.dataclass
 class TaskData:
     """What every condition of a task reads: the records, datasets, tokenizer and evaluation paths."""
 
@@ -250,7 +249,7 @@ def scene_offset(record: SceneRecord) -> np.ndarray:
 
 
 __all__: List[str] = [
-    "HOST_COLUMNS", "TARGETS", "BenchCollator", "TaskData", "load_task_data", "data_dir_of", "gt_dir_of", "load_tokenizer", "make_dataset",
-    "perturb_control", "prepare_data", "prepare_tokenizer", "random_code_control", "scene_config", "scene_offset",
+    "HOST_COLUMNS", "TARGETS", "BenchCollator", "TaskData", "data_dir_of", "gt_dir_of", "load_task_data",
+    "load_tokenizer", "make_dataset", "perturb_control", "prepare_data", "prepare_tokenizer", "random_code_control", "scene_config", "scene_offset",
     "split_records", "target_layout", "write_split_metadata",
 ]
