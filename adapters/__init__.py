@@ -7,9 +7,7 @@ user adapters of the default priority, and the generic ``stem_path`` fallback al
 from .base import BackboneAdapter, resolve_path
 from .registry import (
     FALLBACK_PRIORITY,
-    REGISTRY,
     AdapterLookupError,
-    AdapterRegistry,
     build_backbone,
     detect_adapter,
     get_adapter,
@@ -26,10 +24,8 @@ from .utonia import UtoniaAdapter
 
 __all__ = [
     "AdapterLookupError",
-    "AdapterRegistry",
     "BackboneAdapter",
     "FALLBACK_PRIORITY",
-    "REGISTRY",
     "SonataAdapter",
     "StemPathAdapter",
     "UtoniaAdapter",

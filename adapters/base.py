@@ -149,7 +149,8 @@ class BackboneAdapter:
 
         Args:
             output: the backbone output.
-            captured: the ``batch`` of the final stage's output, captured by :meth:`attach` during the call.
+            captured: the ``batch`` of the final stage's output, captured during the call by the :class:`StageBatchCapture` hook of
+                :meth:`capture_hooks`.
         """
         if isinstance(output, Mapping) and output.get("batch") is not None:
             return output["batch"].long()

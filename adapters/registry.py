@@ -1,7 +1,8 @@
 """The backbone-adapter registry (Pointcept-style): ``@register_adapter("name", priority=...)`` adds a class.
 
 Detection (:func:`detect_adapter`) asks the registered adapters in priority order (highest first; equal
-priorities in registration order) whether they recognise an encoder. Built-ins: ``sonata`` and ``utonia`` at
+priorities in registration order) whether they recognise an encoder. The module functions are the one door: the
+registry object behind them is private. Built-ins: ``sonata`` and ``utonia`` at
 priority 0, the generic ``stem_path`` fallback at :data:`FALLBACK_PRIORITY` (always last). A user adapter
 registered with the default priority 0 is asked after the built-ins and before the fallback; give it a priority
 above 0 to be asked first.
@@ -17,8 +18,8 @@ from torch import nn
 from .base import BackboneAdapter
 
 __all__ = [
-    "AdapterLookupError", "AdapterRegistry", "DEFAULT_PRIORITY", "FALLBACK_PRIORITY", "REGISTRY", "build_backbone",
-    "detect_adapter", "get_adapter", "register_adapter", "registered_adapters", "unregister_adapter",
+    "AdapterLookupError", "DEFAULT_PRIORITY", "FALLBACK_PRIORITY", "build_backbone", "detect_adapter", "get_adapter",
+    "register_adapter", "registered_adapters", "unregister_adapter",
 ]
 
 DEFAULT_PRIORITY = 0
@@ -48,7 +49,7 @@ class _Entry:
     builder: Optional[Callable[..., nn.Module]]
 
 
-class AdapterRegistry:
+class _AdapterRegistry:
     """Name -> backbone adapter class, with detection priorities and optional builders."""
 
     def __init__(self) -> None:
@@ -95,9 +96,6 @@ class AdapterRegistry:
         """Registered names in detection order (priority, then registration)."""
         return [n for n, _ in sorted(self._entries.items(), key=lambda kv: (-kv[1].priority, kv[1].order))]
 
-    def priority(self, name: str) -> int:
-        return self._lookup(name).priority
-
     def _lookup(self, name: str) -> _Entry:
         if name not in self._entries:
             raise AdapterLookupError(f"no backbone adapter named {name!r}; registered: {self.names()}; {HOW_TO_REGISTER}")
@@ -130,12 +128,12 @@ class AdapterRegistry:
         return entry.builder(**kwargs)
 
 
-REGISTRY = AdapterRegistry()
+_REGISTRY = _AdapterRegistry()
 
 
 def register_adapter(name: str, builder: Optional[Callable[..., nn.Module]] = None, override: bool = False,
                      priority: int = DEFAULT_PRIORITY):
-    """Class decorator registering a :class:`BackboneAdapter` under ``name`` in :data:`REGISTRY`.
+    """Class decorator registering a :class:`BackboneAdapter` under ``name`` in the registry.
 
     Args:
         name: the name used by ``RGBBConfig(backbone_adapter=name)`` and ``swap_backbone(model, name)``.
@@ -146,31 +144,31 @@ def register_adapter(name: str, builder: Optional[Callable[..., nn.Module]] = No
     """
 
     def decorator(cls):
-        return REGISTRY.register(name, cls, builder=builder, priority=priority, override=override)
+        return _REGISTRY.register(name, cls, builder=builder, priority=priority, override=override)
 
     return decorator
 
 
 def unregister_adapter(name: str) -> type:
-    """Remove ``name`` from :data:`REGISTRY`; returns its class."""
-    return REGISTRY.unregister(name)
+    """Remove ``name`` from the registry; returns its class."""
+    return _REGISTRY.unregister(name)
 
 
 def registered_adapters() -> List[str]:
     """Names of the registered adapters, in detection order."""
-    return REGISTRY.names()
+    return _REGISTRY.names()
 
 
 def get_adapter(name: str) -> BackboneAdapter:
     """An instance of the adapter registered as ``name`` (:class:`AdapterLookupError` if none)."""
-    return REGISTRY.get(name)
+    return _REGISTRY.get(name)
 
 
 def detect_adapter(backbone: nn.Module) -> BackboneAdapter:
     """The first registered adapter, in detection order, that recognises ``backbone``."""
-    return REGISTRY.detect(backbone)
+    return _REGISTRY.detect(backbone)
 
 
 def build_backbone(name: str, **kwargs) -> nn.Module:
     """Build the backbone registered with a builder under ``name``."""
-    return REGISTRY.build(name, **kwargs)
+    return _REGISTRY.build(name, **kwargs)

@@ -20,21 +20,18 @@ tokens (:func:`spatiallm_rgbb.method.micro_batch_share`). The last step's terms 
 
 from __future__ import annotations
 
-import inspect
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, Tuple
 
 import torch
 from torch import nn
 
-from ..codes import NUM_CODE_CHANNELS
+from ..codes import GRID_COLUMNS, NUM_CODE_CHANNELS
 from ..config import RGBBConfig
 from ..method import IGNORE_INDEX, micro_batch_share, regularized_loss, regularizer_terms
-from .runtime import ForwardWrapHook
+from .runtime import ForwardWrapHook, forward_argument, forward_signature
 from .state import CallState
 
 __all__ = ["IGNORE_INDEX", "RegularizerLossHook", "check_point_clouds", "regularizer_terms"]
-
-GRID_COLUMNS = 3
 
 
 def check_point_clouds(point_clouds: Any, base_in_channels: int) -> None:
@@ -46,7 +43,8 @@ def check_point_clouds(point_clouds: Any, base_in_channels: int) -> None:
 
     Raises:
         TypeError: not a torch.Tensor, or an integer / bool dtype.
-        ValueError: not 3-D, or a row with a NaN code that is not an all-NaN padding row.
+        ValueError: not 3-D, a row width that is neither black nor black + 3 code columns, or a row with a NaN code
+            that is not an all-NaN padding row.
     """
     if point_clouds is None:
         return
@@ -62,8 +60,16 @@ def check_point_clouds(point_clouds: Any, base_in_channels: int) -> None:
         )
     if point_clouds.dim() != 3:
         raise ValueError(f"point_clouds must have shape (B, N, C), got {tuple(point_clouds.shape)}")
-    if point_clouds.shape[-1] != GRID_COLUMNS + int(base_in_channels) + NUM_CODE_CHANNELS:
-        return  # no code columns (all black), or a width the backbone hook reports
+    black = GRID_COLUMNS + int(base_in_channels)
+    width = int(point_clouds.shape[-1])
+    if width == black:
+        return  # no code columns: all black
+    if width != black + NUM_CODE_CHANNELS:
+        raise ValueError(
+            f"point_clouds rows have {width} columns; this host expects {black} ([grid(3), feat({base_in_channels})], "
+            f"all black) or {black + NUM_CODE_CHANNELS} (the same + the {NUM_CODE_CHANNELS} RGBB code columns, "
+            "spatiallm_rgbb.append_groups)"
+        )
     nan_rows = torch.isnan(point_clouds)
     bad = nan_rows[..., -NUM_CODE_CHANNELS:].any(dim=-1) & ~nan_rows.all(dim=-1)
     if bool(bad.any()):
@@ -86,30 +92,18 @@ class RegularizerLossHook(ForwardWrapHook):
     """
 
     def __init__(self, state: CallState, config: RGBBConfig, host: nn.Module, base_in_channels: int):
-        self.runtime = state
+        self.state = state
         self.config = config
         self.base_in_channels = int(base_in_channels)
-        try:
-            self._signature: Optional[inspect.Signature] = inspect.signature(host.forward)
-        except (TypeError, ValueError):
-            self._signature = None
-
-    _micro_batch_share = staticmethod(micro_batch_share)
+        self._signature = forward_signature(host)
 
     def _argument(self, name: str, args: Tuple[Any, ...], kwargs: Dict[str, Any]) -> Any:
-        if name in kwargs:
-            return kwargs[name]
-        if args and self._signature is not None:
-            try:
-                return self._signature.bind_partial(*args).arguments.get(name)
-            except TypeError:
-                return None
-        return None
+        return forward_argument(self._signature, name, args, kwargs)
 
     def before(self, module: nn.Module, args: Tuple[Any, ...], kwargs: Dict[str, Any]) -> None:
         check_point_clouds(self._argument("point_clouds", args, kwargs), self.base_in_channels)
-        self.runtime.scene_stats.clear()
-        self.runtime.calls["host"] += 1
+        self.state.scene_stats.clear()
+        self.state.calls["host"] += 1
 
     def after(self, module: nn.Module, args: Tuple[Any, ...], kwargs: Dict[str, Any], output: Any) -> Any:
         labels = self._argument("labels", args, kwargs)
@@ -119,13 +113,13 @@ class RegularizerLossHook(ForwardWrapHook):
         loss = output[0] if is_tuple else getattr(output, "loss", None)
         if loss is None:
             return None
-        terms = regularizer_terms(self.runtime.scene_stats, self.config.eps)
+        terms = regularizer_terms(self.state.scene_stats, self.config.eps)
         if terms is None:
-            self.runtime.last_terms = {"loss_ar": loss.detach(), "loss": loss.detach()}
+            self.state.last_terms = {"loss_ar": loss.detach(), "loss": loss.detach()}
             return None
         share = micro_batch_share(labels, kwargs.get("num_items_in_batch"))
         total = regularized_loss(loss, terms, self.config, share)
-        self.runtime.last_terms = {
+        self.state.last_terms = {
             "loss_ar": loss.detach(),
             "loss_ratio": terms["ratio"].detach(),
             "loss_budget": terms["budget"].detach(),

@@ -10,12 +10,34 @@ reverse order: ``attach`` and ``detach`` are symmetric, and after ``remove_all``
 from __future__ import annotations
 
 import functools
+import inspect
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Tuple
 
 from torch import nn
 
-__all__ = ["ForwardWrapHook", "HookRuntime", "ModelHook"]
+__all__ = ["ForwardWrapHook", "HookRuntime", "ModelHook", "forward_argument", "forward_signature"]
+
+
+def forward_signature(module: nn.Module) -> Optional[inspect.Signature]:
+    """``inspect.signature(module.forward)``, or None where it cannot be read (for :func:`forward_argument`)."""
+    try:
+        return inspect.signature(module.forward)
+    except (TypeError, ValueError):
+        return None
+
+
+def forward_argument(signature: Optional[inspect.Signature], name: str, args: Tuple[Any, ...],
+                     kwargs: Dict[str, Any]) -> Any:
+    """The value a forward call passed for parameter ``name``, by keyword or by position (None if not passed)."""
+    if name in kwargs:
+        return kwargs[name]
+    if args and signature is not None:
+        try:
+            return signature.bind_partial(*args).arguments.get(name)
+        except TypeError:
+            return None
+    return None
 
 
 class ModelHook:
@@ -24,9 +46,12 @@ class ModelHook:
     Attributes:
         prepend: register ``post_forward`` before the module's other forward hooks (it then sees the module's own
             output, before e.g. ``swap_backbone``'s output conversion).
+        with_kwargs: ``post_forward`` also receives the call's keyword arguments:
+            ``post_forward(module, args, kwargs, output)``.
     """
 
     prepend: bool = False
+    with_kwargs: bool = False
 
     def pre_forward(self, module: nn.Module, args: Tuple[Any, ...]) -> Optional[Tuple[Any, ...]]:
         """Before ``module.forward``: return new positional args, or None to keep them."""
@@ -39,7 +64,11 @@ class ModelHook:
 
 class ForwardWrapHook:
     """Base of a hook that wraps ``module.forward`` (keyword arguments included): override :meth:`before` and
-    :meth:`after`."""
+    :meth:`after`, or :meth:`call` to run something else than the previous forward."""
+
+    def call(self, module: nn.Module, previous: Any, args: Tuple[Any, ...], kwargs: Dict[str, Any]) -> Any:
+        """Run the wrapped call: by default the forward that was there before."""
+        return previous(*args, **kwargs)
 
     def before(self, module: nn.Module, args: Tuple[Any, ...], kwargs: Dict[str, Any]) -> None:
         return None
@@ -55,7 +84,7 @@ def _overrides(hook: Any, name: str, base: type) -> bool:
 
 def _wrapped_forward(hook: ForwardWrapHook, module: nn.Module, previous: Any, *args: Any, **kwargs: Any) -> Any:
     hook.before(module, args, kwargs)
-    output = previous(*args, **kwargs)
+    output = hook.call(module, previous, args, kwargs)
     replaced = hook.after(module, args, kwargs, output)
     return output if replaced is None else replaced
 
@@ -79,9 +108,9 @@ class HookRuntime:
     def __len__(self) -> int:
         return len(self._attached)
 
-    def hooks(self) -> List[Tuple[nn.Module, Any]]:
-        """``(module, hook)`` for every attached hook, in attach order."""
-        return [(a.module, a.hook) for a in self._attached]
+    def attached(self, module: nn.Module, kind: type) -> bool:
+        """Whether a hook of type ``kind`` is attached to ``module`` by this runtime."""
+        return any(a.module is module and isinstance(a.hook, kind) for a in self._attached)
 
     def add(self, module: nn.Module, hook: ModelHook) -> ModelHook:
         """Register ``hook.pre_forward`` / ``hook.post_forward`` (whichever it overrides) on ``module``."""
@@ -91,7 +120,8 @@ class HookRuntime:
         if _overrides(hook, "pre_forward", ModelHook):
             entry.handles.append(module.register_forward_pre_hook(hook.pre_forward))
         if _overrides(hook, "post_forward", ModelHook):
-            entry.handles.append(module.register_forward_hook(hook.post_forward, prepend=hook.prepend))
+            entry.handles.append(module.register_forward_hook(hook.post_forward, prepend=hook.prepend,
+                                                              with_kwargs=hook.with_kwargs))
         self._attached.append(entry)
         return hook
 

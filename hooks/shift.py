@@ -46,13 +46,13 @@ class SemanticShiftStage:
 
     def __init__(self, backbone_adapter, state: CallState, shift: SemanticShift, config):
         self.adapter = backbone_adapter
-        self.runtime = state
+        self.state = state
         self.shift = shift
         self.config = config
 
     def __call__(self, module: nn.Module, frame: CallFrame, output: Any) -> Any:
         """The backbone output of a top-level call with every scene's tokens shifted."""
-        runtime = self.runtime
+        state = self.state
         adapter = self.adapter
         tokens = adapter.token_features(output)
         scene_ids = torch.unique(frame.scene).tolist()
@@ -71,7 +71,7 @@ class SemanticShiftStage:
             token_mask = token_scene == scene
             result = self.shift(tokens[token_mask] if len(scene_ids) > 1 else tokens, prototypes[i], counts[i] > 0,
                                 alpha=self.config.alpha)
-            runtime.scene_stats.append(
+            state.scene_stats.append(
                 SceneStats(counts=counts[i].to(torch.float32), weights=result.weights, ratio_logits=result.ratio_logits)
             )
             if len(scene_ids) == 1:
@@ -129,20 +129,20 @@ class SemanticShiftStage:
 
     def _filtered_tokens(self, module: nn.Module, data, masks: List[torch.Tensor], dtype: torch.dtype) -> torch.Tensor:
         """(len(masks), C) mean token of the encoder run on each subset of ``data``."""
-        adapter, runtime = self.adapter, self.runtime
+        adapter, state = self.adapter, self.state
         if len(masks) == 1 or not self._batched(module):
             rows = []
             for mask in masks:
-                with runtime.filtered_pass():
+                with state.filtered_pass():
                     out = module(adapter.subset_input(data, mask))
                 rows.append(adapter.token_features(out).to(dtype).mean(dim=0))
             return torch.stack(rows)
         batched = adapter.batched_subsets(data, masks)
-        runtime.inner_stage_batch = None
-        with runtime.filtered_pass():
+        state.inner_stage_batch = None
+        with state.filtered_pass():
             out = module(batched)
         feats = adapter.token_features(out).to(dtype)
-        which = adapter.token_batch(out, runtime.inner_stage_batch)
+        which = adapter.token_batch(out, state.inner_stage_batch)
         if which is None:
             raise RuntimeError(
                 "batched class-filtered passes need the encoder to tell which subset each token belongs to; "

@@ -18,7 +18,7 @@ import torch
 
 from ..method import SceneStats
 
-__all__ = ["CallFrame", "CallState", "RGBBRuntime", "SceneStats"]
+__all__ = ["CallFrame", "CallState", "SceneStats"]
 
 
 @dataclass
@@ -46,7 +46,7 @@ class CallFrame:
 
 @dataclass
 class CallState:
-    """Mutable state of one wrapped model (``plugin.runtime``; see the module docstring).
+    """Mutable state of one wrapped model (``plugin.state``; see the module docstring).
 
     Attributes:
         frames: the stack of open backbone calls.
@@ -93,5 +93,3 @@ class CallState:
         self.scene_stats.clear()
         self.inner_stage_batch = None
 
-
-RGBBRuntime = CallState  # the name before the hook runtime existed

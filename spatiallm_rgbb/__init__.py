@@ -6,12 +6,10 @@
 >>> spatiallm_rgbb.unwrap(model)                        # back to the original model
 """
 
-import importlib
-import sys
-import types
-from typing import TYPE_CHECKING, Any, List
+from typing import TYPE_CHECKING
 
-__version__ = "0.1.0"
+from ._version import __version__
+from .lazy_exports import lazy_exports as _lazy_exports
 
 # The public names resolve lazily (PEP 562), so that ``import spatiallm_rgbb`` and ``spatiallm-rgbb --help``
 # import no torch; the first use of a name imports its module. {name -> submodule}
@@ -38,30 +36,7 @@ if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
     from .wrap import get_plugin, last_loss_terms, unwrap, wrap
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module, __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> List[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
-
-
-class _Package(types.ModuleType):
-    """Keeps a public function whose name is also a submodule (``wrap``) from being replaced by that submodule
-    when the submodule is first imported (the import system sets it as an attribute of the package)."""
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if isinstance(value, types.ModuleType) and _EXPORTS.get(name) == "." + name:
-            return  # reachable as sys.modules["spatiallm_rgbb.<name>"]; the attribute stays the function
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package
+__getattr__, __dir__ = _lazy_exports(__name__, _EXPORTS)
 
 __all__ = [
     "FOREGROUND_NAMES",

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Union
@@ -28,10 +27,11 @@ from typing import Any, Dict, Union
 import torch
 from torch import nn
 
-from . import __version__
+from ._version import __version__
 from .atomic_io import atomic_directory, recover_directory
 from .config import RGBBConfig
 from .containers import find_wrapped_host
+from .hub_ids import HUB_ORG_NAME
 from .module import PLUGIN_ATTR
 from .plugin_state import PROJECTOR_PREFIX, WIDTH_KEYS, check_tensors, load_plugin_state
 
@@ -48,7 +48,6 @@ _CARD_MARK = "<!-- written by spatiallm_rgbb.save_adapter -->"
 _META_FIELDS = ("format_version", "spatiallm_rgbb_version", "rgbb_config", "backbone_adapter", "base_in_channels",
                 "stem_width", "token_width", "includes_projector")
 _REQUIRED_META = tuple(k for k in _META_FIELDS if k != "spatiallm_rgbb_version")
-_HUB_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
 PathLike = Union[str, os.PathLike]
 
 
@@ -156,7 +155,7 @@ def resolve_adapter_path(adapter: PathLike) -> Path:
     if isinstance(adapter, (bytes, bytearray)) or not isinstance(adapter, (str, os.PathLike)):
         raise TypeError(f"adapter must be a folder path or a Hub id 'org/name', got {type(adapter).__name__}")
     path = Path(adapter)
-    if path.exists() or not _HUB_ID.match(str(adapter)):
+    if path.exists() or not HUB_ORG_NAME.match(str(adapter)):
         return path
     try:
         from huggingface_hub import snapshot_download

@@ -9,7 +9,9 @@ Warnings raised while a command runs are printed as one line ``warning: <message
 never break a progress bar). Errors: the project's clear errors on bad input (ValueError, TypeError, OSError such as FileNotFoundError, a
 missing optional dependency) end the command with exit code 2 and one line ``spatiallm-rgbb <command>: error:
 <message>`` on stderr, no traceback; anything else with exit code 1, one line and a hint to rerun with
-``--debug`` (or ``SPATIALLM_RGBB_DEBUG=1``) for the traceback; Ctrl-C with exit code 130.
+``--debug`` (or ``SPATIALLM_RGBB_DEBUG=1``) for the traceback; Ctrl-C with exit code 130. A closed stdout
+(``spatiallm-rgbb eval ... | head``) ends the command quietly with exit code 141 (128 + SIGPIPE, as Unix tools
+report it), after the files it writes (commands write their files before they print).
 """
 
 from __future__ import annotations
@@ -21,12 +23,14 @@ import sys
 from dataclasses import dataclass
 from typing import List, Optional, Sequence
 
-from . import __version__
+from ._version import __version__
 from .cliutils import HelpFormatter, apply_conventions, missing_dependency_message, warnings_as_lines
 
 DEBUG_ENV = "SPATIALLM_RGBB_DEBUG"
 #: exceptions that mean "bad input" (exit code 2, the message is the whole story)
 CLEAR_ERRORS = (ValueError, TypeError, OSError, KeyError)
+#: exit code after the reader of stdout went away (128 + SIGPIPE)
+CLOSED_PIPE_EXIT = 141
 
 
 @dataclass(frozen=True)
@@ -135,6 +139,17 @@ def _one_line(exc: BaseException) -> str:
     return text
 
 
+def _closed_stdout() -> int:
+    """The reader of stdout is gone (``| head``): point stdout at /dev/null so that nothing else fails on it."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # stdout without a file descriptor (a test's StringIO)
+        pass
+    return CLOSED_PIPE_EXIT
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Parse ``argv`` (default ``sys.argv[1:]``), run the command, map errors to exit codes (see the module)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -151,7 +166,11 @@ def main(argv: Optional[List[str]] = None) -> int:
             parser.print_help(sys.stderr)
             return 2
         with warnings_as_lines():
-            return int(args._run(args) or 0)
+            code = int(args._run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not as a message at interpreter exit
+        return code
+    except BrokenPipeError:
+        return _closed_stdout()
     except KeyboardInterrupt:
         print(f"{prog}: error: interrupted", file=sys.stderr)
         return 130

@@ -29,6 +29,8 @@ OTHER, FURNITURE, WALL, OPENING = 0, 1, 2, 3
 GROUP_NAMES = ("other", "furniture", "wall", "opening")
 FOREGROUND_NAMES = ("furniture", "wall", "opening")
 NUM_CODE_CHANNELS = 3
+#: the grid coordinates that lead every host row ``[grid(3), feat(F)]``
+GRID_COLUMNS = 3
 
 ArrayLike = Union[np.ndarray, "torch.Tensor"]
 
@@ -185,6 +187,7 @@ def append_codes(point_clouds: ArrayLike, codes: ArrayLike) -> ArrayLike:
     Returns:
         (…, N, 3 + F + 3) rows, same array type and dtype as ``point_clouds``.
     """
+    _check_host_rows(point_clouds)
     if tuple(point_clouds.shape[:-1]) != tuple(codes.shape[:-1]) or codes.shape[-1] != NUM_CODE_CHANNELS:
         raise ValueError(
             f"codes of shape {tuple(codes.shape)} do not match point_clouds of shape {tuple(point_clouds.shape)}: "
@@ -206,8 +209,25 @@ def append_codes(point_clouds: ArrayLike, codes: ArrayLike) -> ArrayLike:
     return np.concatenate([pc, c], axis=-1)
 
 
+def _check_host_rows(point_clouds: ArrayLike) -> None:
+    shape = tuple(point_clouds.shape)
+    if len(shape) not in (2, 3) or shape[-1] <= GRID_COLUMNS:
+        raise ValueError(
+            f"point_clouds of shape {shape} are not host rows: expected (N, 3 + F) or (B, N, 3 + F) rows "
+            f"[grid(3), feat(F)] with F >= 1 (SpatialLM: 9 columns [grid, xyz, rgb]); an (N, 3) array of xyz alone "
+            "has no feature columns for the code to follow"
+        )
+
+
 def append_groups(point_clouds: ArrayLike, groups: ArrayLike, intensity: float = 1.0) -> ArrayLike:
     """Shortcut: ``append_codes(point_clouds, groups_to_codes(groups, intensity))`` for (N,) or (B, N) groups."""
+    _check_host_rows(point_clouds)
+    group_shape = tuple(groups.shape) if hasattr(groups, "shape") else np.shape(groups)
+    if group_shape != tuple(point_clouds.shape[:-1]):
+        raise ValueError(
+            f"groups of shape {group_shape} do not match point_clouds of shape {tuple(point_clouds.shape)}: "
+            f"expected one group id per row, shape {tuple(point_clouds.shape[:-1])}"
+        )
     if _is_torch(groups):
         codes = groups_to_codes(groups.reshape(-1), intensity).reshape(*groups.shape, 3)
     else:

@@ -91,14 +91,12 @@ class SemanticShift(nn.Module):
 
     Args:
         width: token width C.
-        alpha: default residual scale (the plugin passes the config's live value to :meth:`forward`).
         delta_hidden, router_hidden, aux_hidden: hidden widths.
     """
 
-    def __init__(self, width: int, alpha: float, delta_hidden: int = 64, router_hidden: int = 128, aux_hidden: int = 32):
+    def __init__(self, width: int, delta_hidden: int = 64, router_hidden: int = 128, aux_hidden: int = 32):
         super().__init__()
         self.width = int(width)
-        self.alpha = float(alpha)
         self.blocks = channel_blocks(self.width)
         self.deltas = nn.ModuleList(
             nn.Sequential(nn.Linear(width, delta_hidden), nn.GELU(), nn.Linear(delta_hidden, b.stop - b.start))
@@ -130,7 +128,7 @@ class SemanticShift(nn.Module):
         return torch.cat([means, norms])
 
     def forward(
-        self, tokens: torch.Tensor, prototypes: torch.Tensor, present: torch.Tensor, alpha: Optional[float] = None
+        self, tokens: torch.Tensor, prototypes: torch.Tensor, present: torch.Tensor, alpha: float
     ) -> ShiftResult:
         """Shift one scene's tokens.
 
@@ -138,8 +136,8 @@ class SemanticShift(nn.Module):
             tokens: (n, C) encoder tokens of the full raw+RGBB cloud.
             prototypes: (3, C) mean-pooled tokens of the class-filtered passes (zeros for empty groups).
             present: (3,) bool, whether each group had any point.
-            alpha: residual scale for this call (the hook passes ``RGBBConfig.alpha``, read live); default the
-                ``alpha`` given at construction.
+            alpha: residual scale for this call (the shift stage passes ``RGBBConfig.alpha``, read live at
+                every call; the module holds no copy of it).
         """
         if tokens.shape[-1] != self.width or prototypes.shape != (NUM_GROUPS, self.width):
             raise ValueError(
@@ -148,8 +146,7 @@ class SemanticShift(nn.Module):
             )
         deltas = self.class_deltas(prototypes, present)
         weights = torch.softmax(self.router(tokens), dim=-1)
-        scale = self.alpha if alpha is None else float(alpha)
-        shifted = tokens + scale * (weights @ deltas)
+        shifted = tokens + float(alpha) * (weights @ deltas)
         ratio_logits = self.ratio_head(self.summary(deltas))
         return ShiftResult(tokens=shifted, weights=weights, deltas=deltas, ratio_logits=ratio_logits)
 

@@ -30,10 +30,10 @@ class RGBBAdapterModule(nn.Module):
         stem_width: output width of the backbone's stem Linear (Sonata: ``enc_channels[0]``).
         token_width: width C of the encoder tokens the projector takes.
         base_in_channels: the stem's input width without the code (SpatialLM: 6 = xyz + rgb).
-        adapter_name: the registered backbone adapter in use (also ``backbone_adapter_name``).
+        adapter_name: the registered backbone adapter in use.
 
     Attributes:
-        runtime: the per-call :class:`~spatiallm_rgbb.hooks.state.CallState` (frames, statistics, counters).
+        state: the per-call :class:`~spatiallm_rgbb.hooks.state.CallState` (frames, statistics, counters).
         hooks: the :class:`~spatiallm_rgbb.hooks.runtime.HookRuntime` that owns every hook ``wrap`` attached.
     """
 
@@ -49,7 +49,6 @@ class RGBBAdapterModule(nn.Module):
         self.shift: Optional[SemanticShift] = (
             SemanticShift(
                 self.token_width,
-                alpha=config.alpha,
                 delta_hidden=config.delta_hidden,
                 router_hidden=config.router_hidden,
                 aux_hidden=config.aux_hidden,
@@ -57,13 +56,8 @@ class RGBBAdapterModule(nn.Module):
             if config.use_shift
             else None
         )
-        self.runtime = CallState()
+        self.state = CallState()
         self.hooks = HookRuntime()
-
-    @property
-    def backbone_adapter_name(self) -> str:
-        """The registered backbone adapter in use (``adapter_name``: the backbone adapter, not this module)."""
-        return self.adapter_name
 
     def set_trainable(self, enabled: bool = True) -> None:
         """``requires_grad = enabled`` on every plugin parameter, except the stem's code columns when the config

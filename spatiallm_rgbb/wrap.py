@@ -131,7 +131,7 @@ def attach(model: nn.Module, config: RGBBConfig) -> RGBBAdapterModule:
             raise AssertionError(f"plugin parameter {name!r} contains {bad}, which host freezing recipes match")
     model.add_module(PLUGIN_ATTR, plugin)
 
-    state, hooks = plugin.runtime, plugin.hooks
+    state, hooks = plugin.state, plugin.hooks
     stage = SemanticShiftStage(backbone_adapter, state, plugin.shift, config) if plugin.shift is not None else None
     hooks.add(backbone, BackboneCallHook(backbone_adapter, state, stem.in_features, plugin, stage))
     hooks.add(stem, StemCodeHook(state, plugin))
@@ -148,7 +148,7 @@ def unwrap(model: nn.Module) -> nn.Module:
     host = find_wrapped_host(model)
     plugin: RGBBAdapterModule = getattr(host, PLUGIN_ATTR)
     plugin.hooks.remove_all()
-    plugin.runtime.reset()
+    plugin.state.reset()
     delattr(host, PLUGIN_ATTR)
     return model
 
@@ -161,4 +161,4 @@ def last_loss_terms(model: nn.Module) -> Dict[str, Any]:
     ``foreground_scenes``, ``share`` (the weight the regularizers got: this micro-batch's share of the label tokens
     when the Trainer passes ``num_items_in_batch``, else 1). Empty before the first forward with labels.
     """
-    return dict(get_plugin(model).runtime.last_terms)
+    return dict(get_plugin(model).state.last_terms)

@@ -323,7 +323,7 @@ INPUT_ROWS = {
     "two_dims": (lambda r: r[0], ValueError, ("(B, N, C)", "(200, 12)")),
     "nan_code_real_point": (_nan_code_row, ValueError, ("NaN in the code columns", "sample 0, row 5", "padding")),
     "code_out_of_range": (_code_out_of_range, ValueError, ("code",)),
-    "feat_width": (lambda r: r[..., :-1], ValueError, ("channels", "expected 6", "9")),
+    "row_width": (lambda r: r[..., :-1], ValueError, ("point_clouds rows have 11 columns", "9", "12")),
 }
 
 
@@ -341,6 +341,23 @@ def test_all_nan_padding_rows_stay_allowed(wrapped):
     with torch.no_grad():
         torch.testing.assert_close(host(point_clouds=padded)["logits"], host(point_clouds=rows)["logits"])
 
+
+
+APPEND_ROWS = {
+    "xyz_only_tensor": (lambda: append_groups(torch.zeros(5, 3), torch.zeros(5, dtype=torch.long)),
+                        ("point_clouds of shape (5, 3)", "not host rows", "[grid(3), feat(F)]")),
+    "xyz_only_array": (lambda: append_groups(np.zeros((5, 3), np.float32), np.zeros(5, np.int64)),
+                       ("point_clouds of shape (5, 3)", "not host rows")),
+    "groups_too_short": (lambda: append_groups(torch.zeros(5, 9), torch.zeros(4, dtype=torch.long)),
+                         ("groups of shape (4,)", "(5, 9)", "(5,)")),
+    "groups_as_codes": (lambda: append_groups(torch.zeros(5, 9), torch.zeros(5, 3)),
+                        ("groups of shape (5, 3)", "one group id per row")),
+}
+
+
+@pytest.mark.parametrize("call,names", [pytest.param(*v, id=k) for k, v in APPEND_ROWS.items()])
+def test_append_groups_refuses_what_is_not_host_rows(call, names):
+    raises_naming(ValueError, call, *names)
 
 # ------------------------------------------------------------------------------------------------ entry points
 def _wrapped_host():

@@ -40,10 +40,10 @@ def _prototypes(host, rows, **cfg):
         return original(tokens, prototypes, present, **kwargs)
 
     plugin.shift.forward = spy
-    plugin.runtime.calls.update(filtered=0)
+    plugin.state.calls.update(filtered=0)
     with torch.no_grad():
         out = host.point_backbone(_input(rows))
-    calls = plugin.runtime.calls["filtered"]
+    calls = plugin.state.calls["filtered"]
     rgbb.unwrap(host)
     return captured["p"], calls, out
 

@@ -23,11 +23,11 @@ def test_channel_blocks_are_disjoint_and_cover_the_width():
 
 def test_empty_group_contributes_exactly_zero_and_deltas_stay_in_their_block():
     torch.manual_seed(0)
-    shift = SemanticShift(30, alpha=0.5)
+    shift = SemanticShift(30)
     tokens = torch.randn(11, 30)
     prototypes = torch.randn(3, 30)
     present = torch.tensor([True, False, True])
-    result = shift(tokens, prototypes, present)
+    result = shift(tokens, prototypes, present, alpha=0.5)
     assert torch.equal(result.deltas[1], torch.zeros(30))
     for k, block in enumerate(channel_blocks(30)):
         outside = torch.ones(30, dtype=torch.bool)
@@ -39,13 +39,13 @@ def test_empty_group_contributes_exactly_zero_and_deltas_stay_in_their_block():
     expected = tokens + 0.5 * result.weights @ result.deltas
     torch.testing.assert_close(result.tokens, expected)
     # nothing present: the tokens pass through bit for bit
-    none = shift(tokens, prototypes, torch.zeros(3, dtype=torch.bool))
+    none = shift(tokens, prototypes, torch.zeros(3, dtype=torch.bool), alpha=0.5)
     assert torch.equal(none.tokens, tokens)
 
 
 def test_default_shift_size_is_about_0_2m_parameters_at_spatiallm11_width():
     cfg = rgbb.RGBBConfig()
-    shift = SemanticShift(512, cfg.alpha, cfg.delta_hidden, cfg.router_hidden, cfg.aux_hidden)
+    shift = SemanticShift(512, cfg.delta_hidden, cfg.router_hidden, cfg.aux_hidden)
     n = sum(p.numel() for p in shift.parameters())
     assert 180_000 <= n <= 220_000, n
 
@@ -88,7 +88,7 @@ def test_loss_adds_the_weighted_regularizers_averaged_over_foreground_scenes(hos
     out = _train_forward(host, prompt, rows)
     terms = rgbb.last_loss_terms(host)
     assert terms["scenes"] == 3 and terms["foreground_scenes"] == 2
-    stats = list(rgbb.get_plugin(host).runtime.scene_stats)
+    stats = list(rgbb.get_plugin(host).state.scene_stats)
     # recompute by hand from the recorded per-scene statistics
     ratios, budgets, ents = [], [], []
     for st in stats:

@@ -9,7 +9,7 @@ import torch
 from transformers import TrainerCallback
 
 import spatiallm_rgbb as rgbb
-from spatiallm_rgbb.hooks.loss import RegularizerLossHook
+from spatiallm_rgbb.method import micro_batch_share
 from spatiallm_rgbb.train import RGBBCheckpointCallback, RGBBLoggingCallback, add_rgbb_callbacks
 
 from ddp_worker import TEST_LAMBDAS, build_host, make_dataset, make_samples, make_trainer, train_logs
@@ -117,7 +117,7 @@ def test_gradient_accumulation_num_items_and_regularizer_shares(tmp_path):
         assert all(isinstance(n, (int, torch.Tensor)) for n in items)
         counted = sum(int((lab[..., 1:] != -100).sum()) for _, lab in window)
         assert all(int(n) == counted for n in items)
-        shares = [float(RegularizerLossHook._micro_batch_share(lab, n)) for n, lab in window]
+        shares = [float(micro_batch_share(lab, n)) for n, lab in window]
         assert shares[0] != pytest.approx(shares[1])  # unequal answers: unequal shares
         assert sum(shares) == pytest.approx(1.0, abs=1e-6)
     for r in train_logs(trainer):

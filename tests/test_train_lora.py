@@ -52,11 +52,11 @@ def test_apply_lora_adapts_only_llm_projections_and_keeps_the_adapter_in_the_los
         assert p.requires_grad == ("lora_" in n or n.startswith("rgbb.") or n.startswith("point_proj.")), n
 
     model.train()
-    runtime = rgbb.get_plugin(model).runtime
-    calls = runtime.calls["host"]
+    state = rgbb.get_plugin(model).state
+    calls = state.calls["host"]
     out = model(**_batch())
     terms = rgbb.last_loss_terms(model)
-    assert runtime.calls["host"] == calls + 1  # the loss hook ran once through the PEFT tuner
+    assert state.calls["host"] == calls + 1  # the loss hook ran once through the PEFT tuner
     assert "loss_ratio" in terms and torch.equal(out.loss.detach(), terms["loss"])
     assert abs(float(terms["loss"] - terms["loss_ar"])) > 1e-4
     out.loss.backward()
@@ -210,3 +210,42 @@ def test_spatiallm11_shapes_parameter_counts_and_saving():
     assert rep["lora"]["trainable_params"] == parts["lora"] + parts["projector"] + parts["rgbb_plugin"]
     assert rep["full"]["trainable_params"] == sum(v for k, v in parts.items() if k != "lora")
     assert rep["saving"]["train_state_saved_fraction"] > 0.99
+
+
+def test_route_tuner_through_call_is_a_plugin_hook_that_unwrap_removes():
+    """A peft-0.13-style tuner (``forward`` calls ``self.model.forward``) is routed through ``self.model(...)`` by a
+    hook of the plugin's HookRuntime: the host's module hooks then run, a second call adds nothing, unwrap undoes it."""
+    from torch import nn
+
+    from spatiallm_rgbb.train import route_tuner_through_call
+
+    class Tuner(nn.Module):
+        def __init__(self, model):
+            super().__init__()
+            self.model = model
+
+        def forward(self, *args, **kwargs):
+            return self.model.forward(*args, **kwargs)
+
+    class Peft(nn.Module):
+        def __init__(self, model):
+            super().__init__()
+            self.base_model = Tuner(model)
+
+    host = build_host()
+    peft = Peft(host)
+    seen = []
+    handle = host.register_forward_hook(lambda *a: seen.append(1))
+    batch = _batch(1)
+    peft.base_model(**batch)
+    assert seen == []  # the bypass: module hooks of the host do not run
+    hooks = rgbb.get_plugin(host).hooks
+    n = len(hooks)
+    route_tuner_through_call(peft)
+    route_tuner_through_call(peft)
+    assert len(hooks) == n + 1
+    peft.base_model(**batch)
+    assert seen == [1]
+    rgbb.unwrap(host)
+    assert "forward" not in peft.base_model.__dict__
+    handle.remove()

@@ -136,7 +136,7 @@ def test_wrap_leaves_host_state_dict_keys_and_shapes_unchanged(host):
 def test_generate_with_coloured_point_clouds_runs_the_semantic_path_once(host, prompt, scene):
     rgbb.wrap(host)
     coloured = append_groups(scene["rows"], scene["groups"])
-    calls = rgbb.get_plugin(host).runtime.calls
+    calls = rgbb.get_plugin(host).state.calls
     calls.update(backbone=0, filtered=0)
     out = host.generate(**prompt, point_clouds=coloured[None], max_new_tokens=5, do_sample=False)
     assert out.shape[1] == prompt["input_ids"].shape[1] + 5

@@ -113,5 +113,5 @@ class VariantSwitcher:
     def calls(self) -> Dict[str, int]:
         if not rgbb.is_wrapped(self.model):
             return {"backbone": 0, "filtered": 0}
-        calls = rgbb.get_plugin(self.model).runtime.calls
+        calls = rgbb.get_plugin(self.model).state.calls
         return {"backbone": int(calls["backbone"]), "filtered": int(calls["filtered"])}

@@ -38,7 +38,7 @@ def check_2_black(c: Ctx) -> str:
     ref2_rng = torch.get_rng_state()
     plugin = c.wrap()
     c.randomize_plugin()  # a "trained" plugin: non-zero code stem, router, deltas
-    before = dict(plugin.runtime.calls)
+    before = dict(plugin.state.calls)
     out = {}
     out["no_code_columns"] = maxdiff(c.logits(c.pc_base), c.ref_logits)
     rng_ok = torch.equal(torch.get_rng_state(), c.ref_rng)
@@ -46,7 +46,7 @@ def check_2_black(c: Ctx) -> str:
     rng_ok = rng_ok and torch.equal(torch.get_rng_state(), c.ref_rng)
     out["batch2_nan_padded_zero_codes"] = maxdiff(c.logits(c.pc2_black, ids=c.ids2, mask=c.mask2), ref2)
     rng_ok = rng_ok and torch.equal(torch.get_rng_state(), ref2_rng)
-    filtered = plugin.runtime.calls["filtered"] - before["filtered"]
+    filtered = plugin.state.calls["filtered"] - before["filtered"]
     c.numbers["check2_max_abs_logit_diff"] = out
     for k, v in out.items():
         expect(v <= TOL, f"{k}: max |logits - unwrapped| = {v:.3g} > {TOL}")
@@ -197,12 +197,12 @@ def check_5_generate(c: Ctx) -> str:
     torch.manual_seed(c.seed)
     with torch.no_grad():
         first = c.host(input_ids=prompt, attention_mask=mask, point_clouds=c.pc_col).logits[0, -1].argmax()
-    before = dict(plugin.runtime.calls)
+    before = dict(plugin.state.calls)
     torch.manual_seed(c.seed)
     with torch.no_grad():
         gen = c.host.generate(input_ids=prompt, attention_mask=mask, point_clouds=c.pc_col, max_new_tokens=4,
                               do_sample=False, pad_token_id=0)
-    calls = plugin.runtime.calls["backbone"] - before["backbone"]
+    calls = plugin.state.calls["backbone"] - before["backbone"]
     c.numbers["check5"] = {"attn_implementation": attn, "generated": gen[0, len(PROMPT):].tolist(),
                            "backbone_calls": calls}
     expect(attn == "sdpa", f"the host runs attention {attn!r}, expected 'sdpa'")

@@ -85,7 +85,7 @@ def _prototypes(c: Ctx, passes: str, seed: int, shuffle: bool, pc: Optional[torc
             m.shuffle_orders = m.shuffle_orders and shuffle
     if first_order is not None:
         backbone.order = [first_order] + [o for o in saved_order if o != first_order]
-    before = plugin.runtime.calls["filtered"]
+    before = plugin.state.calls["filtered"]
     try:
         proj = c.projector_input(c.pc_col if pc is None else pc, seed=seed)
     finally:
@@ -94,7 +94,7 @@ def _prototypes(c: Ctx, passes: str, seed: int, shuffle: bool, pc: Optional[torc
         for name, m in backbone.named_modules():
             if name in saved:
                 m.shuffle_orders = saved[name]
-    calls = plugin.runtime.calls["filtered"] - before
+    calls = plugin.state.calls["filtered"] - before
     c.unwrap_if_wrapped()
     expect(len(seen) == 1, f"the shift ran {len(seen)} times for one scene")
     return seen[0], proj, calls

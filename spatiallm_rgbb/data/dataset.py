@@ -16,7 +16,6 @@ The collator right-pads token sequences and pads point clouds with NaN rows (the
 from __future__ import annotations
 
 import csv
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Union
@@ -25,6 +24,7 @@ import numpy as np
 import torch
 
 from ..layout import Layout
+from .oracle import DEFAULT_BOX_MARGIN
 from .ply import load_labels, read_point_cloud
 from .preprocess import DEFAULT_NUM_BINS, grid_size_for, preprocess_point_cloud
 
@@ -196,7 +196,7 @@ class LayoutDataset(torch.utils.data.Dataset):
         max_length: raise if a sample's token count exceeds it (SpatialLM's ``cutoff_len``); None: no limit.
         cache: keep preprocessed samples in memory after the first access.
         box_margin: with ``code_source="oracle"``: metres added to each box's half-extents (see
-            :mod:`spatiallm_rgbb.data.oracle`; default ``DEFAULT_BOX_MARGIN``, 3 cm).
+            :mod:`spatiallm_rgbb.data.oracle`, which validates it; default ``DEFAULT_BOX_MARGIN``, 3 cm).
     """
 
     def __init__(
@@ -211,7 +211,7 @@ class LayoutDataset(torch.utils.data.Dataset):
         intensity: float = 1.0,
         max_length: Optional[int] = None,
         cache: bool = True,
-        box_margin: Optional[float] = None,
+        box_margin: float = DEFAULT_BOX_MARGIN,
     ) -> None:
         from ..models.tokenizer import build_prompt
 
@@ -235,9 +235,6 @@ class LayoutDataset(torch.utils.data.Dataset):
         self.control = control
         self.intensity = float(intensity)
         self.max_length = max_length
-        if box_margin is not None and (isinstance(box_margin, bool) or not isinstance(box_margin, (int, float))
-                                       or not math.isfinite(box_margin) or box_margin < 0):
-            raise ValueError(f"box_margin must be a non-negative number of metres or None, got {box_margin!r}")
         self.box_margin = box_margin
         self._cache: Optional[Dict[int, Dict[str, torch.Tensor]]] = {} if cache else None
         self.prompt_ids = tokenizer(build_prompt(tokenizer, detect_type, code_template=code_template), add_special_tokens=False)["input_ids"]
@@ -253,8 +250,7 @@ class LayoutDataset(torch.utils.data.Dataset):
         if self.code_source == "oracle":
             from .oracle import oracle_groups
 
-            kw = {} if self.box_margin is None else {"box_margin": self.box_margin}
-            return oracle_groups(record.points, record.layout, **kw)
+            return oracle_groups(record.points, record.layout, box_margin=self.box_margin)
         if self.code_source == "labels":
             if record.groups is None:
                 raise ValueError(f"scene {record.scene_id}: code_source='labels' but the record has no groups/labels_path")

@@ -25,7 +25,7 @@ import numpy as np
 
 from .groups import labels_to_groups, load_label_map
 from .lift import View, lift_views
-from .oracle import oracle_from_text
+from .oracle import DEFAULT_BOX_MARGIN, oracle_from_text
 from .target import target_groups_from_indices, target_groups_from_point_map
 from .voxel import voxel_lookup
 
@@ -47,7 +47,8 @@ class SemanticSource:
         label_map: for labels: a JSON path, a mapping, or ``"groups"``.
         label_property: the PLY property name for ``kind == "label_property"``.
         target_group: the active group of a target-only input.
-        box_margin: for ``layout``: metres added to each box half-extent by the oracle (None: the oracle's default).
+        box_margin: for ``layout``: metres added to each box half-extent by the oracle (the commands'
+            ``--box_margin``; validated where the oracle reads it, :func:`~spatiallm_rgbb.data.oracle.oracle_labels`).
     """
 
     kind: Optional[str] = None
@@ -55,7 +56,7 @@ class SemanticSource:
     label_map: Any = None
     label_property: Optional[str] = None
     target_group: str = "furniture"
-    box_margin: Optional[float] = None
+    box_margin: float = DEFAULT_BOX_MARGIN
 
 
 def source_file_for(folder: str, kind: str, cloud_path: str) -> str:
@@ -147,8 +148,7 @@ def target_groups(points: np.ndarray, path: str, group: str, voxel_size: float) 
         raise ValueError(f"{path}: {exc}") from None
 
 
-def _layout_groups(points: np.ndarray, path: str, precedence,
-                   box_margin: Optional[float] = None) -> Tuple[np.ndarray, List[str]]:
+def _layout_groups(points: np.ndarray, path: str, precedence, box_margin: float) -> Tuple[np.ndarray, List[str]]:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"layout file not found: {path}")
     try:
@@ -158,8 +158,7 @@ def _layout_groups(points: np.ndarray, path: str, precedence,
         raise ValueError(f"{path}: not a UTF-8 layout text file ({exc.reason} at byte {exc.start})") from None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        margins = {} if box_margin is None else {"box_margin": box_margin}
-        res = oracle_from_text(points, text, source=path, precedence=precedence, **margins)
+        res = oracle_from_text(points, text, source=path, precedence=precedence, box_margin=box_margin)
     return res.groups, list(res.warnings)
 
 

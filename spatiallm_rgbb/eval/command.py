@@ -73,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
     """
     from .metrics import DEFAULT_THRESHOLDS
     from .pipeline import evaluate
+    from .report import print_report
 
     thresholds = list(DEFAULT_THRESHOLDS)
     if getattr(args, "plot_dir", None):
@@ -84,8 +85,7 @@ def run(args: argparse.Namespace) -> int:
             args.metadata, args.gt_dir, args.pred_dir,
             label_mapping=args.label_mapping, label_from=args.label_from, label_to=args.label_to,
             corrected_distance=args.corrected_distance, corrected_box_z=getattr(args, "corrected_box_z", False),
-            box_classes=_classes(getattr(args, "box_classes", None)), thresholds=thresholds,
-            verbose=not getattr(args, "quiet", False),
+            box_classes=_classes(getattr(args, "box_classes", None)), thresholds=thresholds, verbose=False,
         )
         if args.json:
             atomic_write_json(args.json, result, indent=2)
@@ -96,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
             plot_f1_vs_iou(result, os.path.join(args.plot_dir, "f1_vs_iou.png"))
     except BAD_INPUT_ERRORS as exc:
         return _error("eval", exc)
+    if not getattr(args, "quiet", False):
+        print_report(result)  # after the files: a closed stdout (| head) loses only the printout
     return 0
 
 
@@ -140,7 +142,6 @@ def run_controllability(args: argparse.Namespace) -> int:
             label_mapping=args.label_mapping, label_from=args.label_from, label_to=args.label_to,
             iou_threshold=args.iou, same_class=not args.any_class, reference=args.reference,
         )
-        print(format_controllability(result))
         if args.json:
             atomic_write_json(args.json, result, indent=2)
         if args.plot:
@@ -149,4 +150,5 @@ def run_controllability(args: argparse.Namespace) -> int:
             plot_control_curve(result, args.plot)
     except BAD_INPUT_ERRORS as exc:
         return _error("control-eval", exc)
+    print(format_controllability(result))  # after the files (see run)
     return 0

@@ -31,6 +31,7 @@ from ..data.groups import parse_precedence
 from ..data.preprocess import grid_size_for
 from ..data.oracle import DEFAULT_BOX_MARGIN
 from ..data.sources import SOURCE_KINDS, SemanticSource, scene_groups, source_file_for
+from ..hub_ids import check_model_path
 from ..layout.categories import ARKITSCENES_17, SPATIALLM_59
 from ..models.errors import HostRegistrationError
 
@@ -103,8 +104,7 @@ def source_for(args: argparse.Namespace, cloud: str, folder_input: bool) -> Sema
         path = source_file_for(path, kind, cloud)
     elif not os.path.isfile(path):
         raise FileNotFoundError(f"--{kind} {path}: no such file")
-    return SemanticSource(kind, path, args.label_map, None, args.target_group,
-                          box_margin=getattr(args, "box_margin", None))
+    return SemanticSource(kind, path, args.label_map, None, args.target_group, box_margin=args.box_margin)
 
 
 def check_categories(categories: Sequence[str]) -> List[str]:
@@ -147,6 +147,7 @@ def _hub_file(repo_id: str, filename: str) -> Optional[str]:
 
 def plan(args: argparse.Namespace) -> List[Job]:
     """Every scene's cloud, output and source, all checked before the model is loaded."""
+    check_model_path(args.model_path)  # before the code template lookup, which would ask the Hub
     files, folder_input = scene_files(args.point_cloud)
     jobs = [Job(f, output_path(args.output, f, folder_input), source_for(args, f, folder_input)) for f in files]
     for job in jobs[:1] if folder_input else jobs:

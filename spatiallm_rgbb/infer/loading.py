@@ -25,6 +25,7 @@ from ..adapter_io import CONFIG_NAME
 from ..models.registration import ensure_host_registered
 from ..train.lora import is_lora_bundle, load_lora_bundle
 from ..containers import is_wrapped, wrapped_host_or_none
+from ..hub_ids import check_model_path
 from ..wrap import wrap
 
 PathLike = Union[str, os.PathLike]
@@ -113,6 +114,7 @@ def load_model(
         FileNotFoundError: no such folder or Hub id, no adapter.
         spatiallm_rgbb.models.registration.HostRegistrationError: the model type cannot be registered.
     """
+    check_model_path(model_path)  # a local-looking path that does not exist: at once, not after Hub retries
     dev = resolve_device(device)
     torch_dtype = resolve_dtype(dtype, dev)
     if adapter is not None and not Path(adapter).is_dir():

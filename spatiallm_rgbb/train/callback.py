@@ -36,7 +36,6 @@ applied), the callback notices from the host's call counter, warns once and logs
 
 from __future__ import annotations
 
-import inspect
 import sys
 from typing import Any, Dict, List, Optional
 
@@ -46,7 +45,8 @@ from transformers import TrainerCallback
 from transformers.trainer_callback import CallbackHandler
 
 from ..containers import find_wrapped_host  # noqa: F401 - re-exported: the one public lookup
-from ..hooks.loss import RegularizerLossHook
+from ..hooks.runtime import HookRuntime, ModelHook, forward_argument, forward_signature
+from ..method import micro_batch_share
 from ..wrap import get_plugin, last_loss_terms
 
 TERM_KEYS = ("loss_ratio", "loss_budget", "entropy")
@@ -55,15 +55,17 @@ ROUTING_KEYS = ("routing_furniture", "routing_wall", "routing_opening")
 _SLOTS = 11
 
 
-def _argument(signature: Optional[inspect.Signature], name: str, args: tuple, kwargs: dict) -> Any:
-    if name in kwargs:
-        return kwargs[name]
-    if args and signature is not None:
-        try:
-            return signature.bind_partial(*args).arguments.get(name)
-        except TypeError:
-            return None
-    return None
+class _CaptureHook(ModelHook):
+    """Post hook on the host (after the plugin's loss hook has run): hands each forward to the callback."""
+
+    with_kwargs = True
+
+    def __init__(self, callback: "RGBBLoggingCallback"):
+        self.callback = callback
+
+    def post_forward(self, module: nn.Module, args: tuple, kwargs: dict, output: Any) -> None:
+        self.callback._capture(module, args, kwargs)
+        return None
 
 
 class RGBBLoggingCallback(TrainerCallback):
@@ -77,9 +79,9 @@ class RGBBLoggingCallback(TrainerCallback):
     def __init__(self, prefix: str = "", sync_across_ranks: bool = True):
         self.prefix = prefix
         self.sync_across_ranks = sync_across_ranks
-        self._handle = None
+        self._hooks = HookRuntime()
         self._host: Optional[nn.Module] = None
-        self._signature: Optional[inspect.Signature] = None
+        self._signature = None
         self._pending: List[torch.Tensor] = []
         self._acc: Optional[torch.Tensor] = None
         self._host_calls = 0
@@ -87,11 +89,11 @@ class RGBBLoggingCallback(TrainerCallback):
         self._warned = False
 
     # ------------------------------------------------------------------------------------------ capture
-    def _capture(self, module: nn.Module, args: tuple, kwargs: dict, output: Any) -> None:
-        """Forward hook on the host (runs after the plugin's loss hook): record one training micro-batch."""
+    def _capture(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
+        """After a host forward (the plugin's loss hook has run): record one training micro-batch."""
         if not module.training or not torch.is_grad_enabled():
             return
-        labels = _argument(self._signature, "labels", args, kwargs)
+        labels = forward_argument(self._signature, "labels", args, kwargs)
         if labels is None:
             return
         terms = last_loss_terms(module)
@@ -99,9 +101,9 @@ class RGBBLoggingCallback(TrainerCallback):
             return
         share = terms.get("share", None)
         if share is None:
-            share = RegularizerLossHook._micro_batch_share(labels, kwargs.get("num_items_in_batch"))
+            share = micro_batch_share(labels, kwargs.get("num_items_in_batch"))
         self._record(terms, share)
-        self._last_recorded = get_plugin(module).runtime.last_terms
+        self._last_recorded = get_plugin(module).state.last_terms
 
     def _record(self, terms: Dict[str, Any], share: Any) -> None:
         ar = terms["loss_ar"].detach().float().reshape(())
@@ -123,13 +125,13 @@ class RGBBLoggingCallback(TrainerCallback):
     def _check_bypass(self) -> None:
         """Host forwards that skipped module hooks (a PEFT tuner calling ``model.forward`` directly, peft < 0.14):
         fall back to the last terms, weighted by the share the loss hook reports (1 when it reports none)."""
-        runtime = get_plugin(self._host).runtime
-        calls = int(runtime.calls.get("host", 0))
+        state = get_plugin(self._host).state
+        calls = int(state.calls.get("host", 0))
         ran, self._host_calls = calls - self._host_calls, calls
         if ran <= 0 or self._pending or not self._host.training:
             return
-        terms = dict(runtime.last_terms)
-        if "loss_ar" not in terms or self._last_recorded is runtime.last_terms:
+        terms = dict(state.last_terms)
+        if "loss_ar" not in terms or self._last_recorded is state.last_terms:
             return
         if not self._warned:
             import warnings
@@ -142,7 +144,7 @@ class RGBBLoggingCallback(TrainerCallback):
             )
             self._warned = True
         self._record(terms, terms.get("share", 1.0))
-        self._last_recorded = runtime.last_terms
+        self._last_recorded = state.last_terms
 
     def _flush(self) -> None:
         if not self._pending:
@@ -184,12 +186,9 @@ class RGBBLoggingCallback(TrainerCallback):
             raise ValueError("RGBBLoggingCallback needs the model in on_train_begin (the Trainer passes it)")
         self._remove_hook()
         self._host = find_wrapped_host(model)
-        self._host_calls = int(get_plugin(self._host).runtime.calls.get("host", 0))
-        try:
-            self._signature = inspect.signature(self._host.forward)
-        except (TypeError, ValueError):
-            self._signature = None
-        self._handle = self._host.register_forward_hook(self._capture, with_kwargs=True)
+        self._host_calls = int(get_plugin(self._host).state.calls.get("host", 0))
+        self._signature = forward_signature(self._host)
+        self._hooks.add(self._host, _CaptureHook(self))
         self._pending.clear()
         self._acc = None
         return control
@@ -206,11 +205,11 @@ class RGBBLoggingCallback(TrainerCallback):
         if self._host is None:
             return
         self._check_bypass()
-        self._host_calls = int(get_plugin(self._host).runtime.calls.get("host", 0))
+        self._host_calls = int(get_plugin(self._host).state.calls.get("host", 0))
         self._flush()
 
     def on_log(self, args, state, control, logs=None, **kwargs):
-        if logs is None or "loss" not in logs or self._handle is None:
+        if logs is None or "loss" not in logs or not len(self._hooks):
             return control  # not a training-loss log (evaluation, end-of-train summary)
         self._flush()
         acc = self._acc if self._acc is not None else torch.zeros(_SLOTS, dtype=torch.float64)
@@ -259,9 +258,7 @@ class RGBBLoggingCallback(TrainerCallback):
         return buf
 
     def _remove_hook(self) -> None:
-        if self._handle is not None:
-            self._handle.remove()
-            self._handle = None
+        self._hooks.remove_all()
 
 
 def add_rgbb_callbacks(trainer, logging: bool = True, checkpoints: bool = True, prefix: str = "") -> list:

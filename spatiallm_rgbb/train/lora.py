@@ -30,9 +30,8 @@ import inspect
 import json
 import os
 import re
-import types
 from pathlib import Path
-from typing import Any, Dict, Sequence, Union
+from typing import Any, Dict, Sequence, Tuple, Union
 
 import torch
 from torch import nn
@@ -40,6 +39,7 @@ from torch import nn
 from ..adapter_io import save_adapter
 from ..atomic_io import atomic_directory, recover_directory
 from ..containers import find_wrapped_host, is_wrapped
+from ..hooks.runtime import ForwardWrapHook
 from ..module import PLUGIN_ATTR
 from ..wrap import get_plugin, wrap
 
@@ -71,10 +71,20 @@ def lora_target_regex(target_modules: Sequence[str], exclude: Sequence[str]) -> 
     return rf"^(?!(?:{skip})\.)(?:.*\.)?(?:{ends})$"
 
 
+class _RouteThroughCall(ForwardWrapHook):
+    """Wraps a peft 0.13 tuner's ``forward``: ``self.model(...)`` instead of ``self.model.forward(...)``, so the
+    host's module hooks run."""
+
+    def call(self, module: nn.Module, previous: Any, args: Tuple[Any, ...], kwargs: Dict[str, Any]) -> Any:
+        return module.model(*args, **kwargs)
+
+
 def route_tuner_through_call(peft_model: nn.Module) -> None:
     """Make a PEFT tuner whose ``forward`` calls ``self.model.forward`` go through ``self.model(...)`` instead.
 
     Only patches tuners whose class ``forward`` bypasses ``__call__`` (peft 0.13); later peft is left as it is.
+    The patch is a hook of the wrapped host's :class:`~spatiallm_rgbb.hooks.runtime.HookRuntime` (``plugin.hooks``):
+    ``unwrap`` removes it with the plugin's other hooks. Applying it twice changes nothing.
     """
     tuner = getattr(peft_model, "base_model", None)
     if tuner is None or not hasattr(tuner, "model"):
@@ -85,11 +95,9 @@ def route_tuner_through_call(peft_model: nn.Module) -> None:
         source = "self.model.forward("
     if "self.model.forward(" not in source:
         return
-
-    def forward(self, *args: Any, **kwargs: Any):
-        return self.model(*args, **kwargs)
-
-    tuner.forward = types.MethodType(forward, tuner)
+    hooks = get_plugin(peft_model).hooks
+    if not hooks.attached(tuner, _RouteThroughCall):
+        hooks.wrap_forward(tuner, _RouteThroughCall())
 
 
 def _set_plugin_and_projector_trainable(host: nn.Module, train_adapter: bool, train_projector: bool) -> None:

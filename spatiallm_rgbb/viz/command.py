@@ -63,7 +63,7 @@ def _source(args: argparse.Namespace) -> SemanticSource:
                               label_map=args.label_map, label_property=args.label_property,
                               target_group=args.target_group)
     if args.layout:
-        return SemanticSource(kind="layout", path=args.layout)
+        return SemanticSource(kind="layout", path=args.layout, box_margin=args.box_margin)
     return SemanticSource()
 
 
@@ -84,10 +84,10 @@ def visualize(args: argparse.Namespace) -> Dict[str, int]:
     cloud = read_point_cloud(args.point_cloud, label_property=args.label_property,
                              labels_path=args.labels if source.kind == "labels" else None,
                              nonfinite="drop")  # for viewing, NaN / inf rows are dropped with a warning line
-    if source.kind == "layout":  # the oracle with this command's --box_margin
+    if source.kind == "layout":  # the oracle on the layout read above (its parse warnings already printed)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = oracle_labels(cloud.points, gt, precedence=args.precedence, box_margin=args.box_margin,
+            res = oracle_labels(cloud.points, gt, precedence=args.precedence, box_margin=source.box_margin,
                                 where=args.point_cloud)
         groups, notes = res.groups, res.warnings
     else:
