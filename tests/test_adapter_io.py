@@ -28,8 +28,10 @@ def test_saved_adapter_restores_identical_logits_on_a_fresh_host(tmp_path, token
     rgbb.wrap(model, cfg)
     _perturb(model)
     rows = append_groups(scene["rows"], scene["groups"])[None]
+    labels = prompt["input_ids"].clone()
     with torch.no_grad():
         expected = model(**prompt, point_clouds=rows).logits
+        expected_loss = model(**prompt, point_clouds=rows, labels=labels).loss
     out = rgbb.save_adapter(model, tmp_path / "adapter")
     files = sorted(p.name for p in out.iterdir())
     assert files == ["README.md", "rgbb_adapter.safetensors", "rgbb_config.json"]
@@ -43,7 +45,13 @@ def test_saved_adapter_restores_identical_logits_on_a_fresh_host(tmp_path, token
     assert rgbb.get_plugin(fresh).config == cfg
     with torch.no_grad():
         got = fresh(**prompt, point_clouds=rows).logits
+        got_loss = fresh(**prompt, point_clouds=rows, labels=labels).loss
     torch.testing.assert_close(got, expected, atol=0, rtol=0)
+    torch.testing.assert_close(got_loss, expected_loss, atol=0, rtol=0)  # the ratio head acts on the loss only
+    saved, loaded = rgbb.get_plugin(model).state_dict(), rgbb.get_plugin(fresh).state_dict()
+    assert sorted(loaded) == sorted(saved) == sorted(tensors)
+    for key, value in saved.items():
+        assert torch.equal(loaded[key], value) and torch.equal(tensors[key], value), key
 
 
 def test_projector_travels_with_the_adapter_when_asked(tmp_path, tokenizer, prompt, scene):

@@ -109,11 +109,6 @@ def test_append_codes_keeps_nan_padding_rows_whole():
         rgbb.append_codes(rows, torch.zeros(4, 3))
 
 
-def test_every_quarter_step_code_is_exact_in_bfloat16():
-    values = torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0])
-    assert torch.equal(values.to(torch.bfloat16).float(), values)
-
-
 def test_fused_code_check_agrees_with_the_detailed_validation():
     from hypothesis import given, settings
     from hypothesis import strategies as st

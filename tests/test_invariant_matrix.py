@@ -7,9 +7,10 @@ Invariants (each a test below, run for every combination):
 
 - black input (all-zero code columns, or no code columns) gives the unwrapped host's logits;
 - ``unwrap`` restores the host exactly: state dict, hooks, ``forward``, logits;
-- ``save_adapter`` then ``wrap(adapter=...)`` on a fresh host gives identical logits and loss;
+- ``save_adapter`` then ``wrap(adapter=...)`` on a fresh host gives identical logits, loss, loss terms and every
+  plugin tensor;
 - gradients reach the code stem when it trains (none when ``train_code_stem=False``), and every phi_k, the router
-  and the ratio head when the shift is on;
+  and the ratio head when the shift is on (that test runs on the shift-on combinations only);
 - ``generate`` with black input gives the unwrapped host's tokens;
 - a bf16 host works: the plugin stays float32, black input still gives the unwrapped (bf16) logits.
 
@@ -39,6 +40,7 @@ COMBOS = [
     pytest.param(b, s, p, t, id=f"{b}-{'shift' if s else 'noshift'}-{p}-{'stem' if t else 'frozenstem'}")
     for b, s, p, t in itertools.product(BACKBONES, (True, False), ("batched", "separate"), (True, False))
 ]
+SHIFT_COMBOS = [c for c in COMBOS if c.values[1]]  # use_shift=False builds no phi_k, router or ratio head
 SHIFT_PARTS = ("shift.deltas.0.", "shift.deltas.1.", "shift.deltas.2.", "shift.router.", "shift.ratio_head.")
 HOOK_DICTS = (
     "_forward_hooks",
@@ -172,6 +174,15 @@ def test_save_and_load_round_trip_gives_identical_logits(
         got = fresh(**inputs["prompt"], point_clouds=inputs["coloured"][None], labels=labels)
     torch.testing.assert_close(got.logits, out.logits, atol=0, rtol=0)
     torch.testing.assert_close(got.loss, out.loss, atol=0, rtol=0)
+    # every plugin tensor, not only those the logits see (the ratio head acts on the loss alone)
+    saved, loaded = rgbb.get_plugin(model).state_dict(), rgbb.get_plugin(fresh).state_dict()
+    assert sorted(loaded) == sorted(saved) and any(k.startswith("code_stem.") for k in saved)
+    assert use_shift == any(k.startswith("shift.ratio_head.") for k in saved)
+    for key, value in saved.items():
+        assert loaded[key].dtype == value.dtype and torch.equal(loaded[key], value), key
+    for name in ("loss_ratio", "loss_budget", "entropy"):
+        if use_shift:
+            assert torch.equal(rgbb.last_loss_terms(fresh)[name], rgbb.last_loss_terms(model)[name]), name
 
 
 def _backward(model, inputs) -> Dict[str, torch.Tensor]:
@@ -193,10 +204,8 @@ def test_code_stem_gets_gradients_only_when_it_trains(bases, inputs, backbone, u
         assert all(g is None for g in stem)
 
 
-@pytest.mark.parametrize("backbone,use_shift,passes,train_stem", COMBOS)
+@pytest.mark.parametrize("backbone,use_shift,passes,train_stem", SHIFT_COMBOS)
 def test_every_phi_k_the_router_and_the_ratio_head_get_gradients(bases, inputs, backbone, use_shift, passes, train_stem):
-    if not use_shift:
-        pytest.skip("use_shift=False builds no phi_k, router or ratio head")
     model = _wrapped(bases, backbone, use_shift, passes, train_stem)
     grads = _backward(model, inputs)
     for part in SHIFT_PARTS:

@@ -69,6 +69,8 @@ def test_save_pretrained_of_a_wrapped_host_keeps_the_plugin_tensors(tmp_path, ti
                                   config=rgbb.RGBBConfig(**TEST_LAMBDAS))
     rgbb.wrap(fresh, adapter=out)
     torch.testing.assert_close(_logits(fresh, inputs), expected, atol=0, rtol=0)
+    loaded = rgbb.get_plugin(fresh).state_dict()  # every plugin tensor, the loss-only ratio head included
+    assert sorted(loaded) == sorted(plugin_sd) and all(torch.equal(loaded[k], v) for k, v in plugin_sd.items())
 
 
 def test_resume_from_a_checkpoint_continues_with_identical_losses(tmp_path):
@@ -102,6 +104,8 @@ def test_resume_from_a_checkpoint_continues_with_identical_losses(tmp_path):
     fresh = rgbb.wrap(SpatialLMLikeForCausalLM.from_pretrained(str(ckpt4)), adapter=out)
     inputs = _inputs()
     torch.testing.assert_close(_logits(fresh, inputs), _logits(straight_host, inputs), atol=0, rtol=0)
+    trained, loaded = rgbb.get_plugin(straight_host).state_dict(), rgbb.get_plugin(fresh).state_dict()
+    assert sorted(loaded) == sorted(trained) and all(torch.equal(loaded[k], v) for k, v in trained.items())
 
 
 def test_adapter_from_checkpoint_rejects_unusable_folders(tmp_path):
