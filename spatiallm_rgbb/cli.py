@@ -58,6 +58,8 @@ COMMANDS: tuple = (
     Command("control-eval", "spatiallm_rgbb.eval.command",
             "controllability: does the prediction follow the code under controls",
             register="register_controllability", run="run_controllability"),
+    Command("train", "spatiallm_rgbb.recipe.command",
+            "fine-tune with SpatialLM's own recipe (its yaml, dataset and tuner) and the RGBB plugin on"),
     Command("bench", "spatiallm_rgbb.bench.command",
             "the synthetic ablation benchmark (variants x seeds, report)"),
     Command("synth", "spatiallm_rgbb.synth.__main__",

@@ -163,6 +163,11 @@ def plan(args: argparse.Namespace) -> List[Job]:
                          f"{args.temperature}, {args.top_p}, {args.top_k} (or pass --greedy)")
     if args.label_map and not any(j.source.kind in ("labels", "label_property") for j in jobs):
         raise ValueError("--label_map applies to --labels or --label_property only")
+    if args.adapter is None:  # an output_dir / checkpoint of `spatiallm-rgbb train` carries its adapter
+        from .loading import trained_adapter
+
+        found = trained_adapter(args.model_path)
+        args.adapter = None if found is None else str(found)
     if args.adapter is None and any(j.source.kind for j in jobs):
         raise ValueError("a semantic source needs --adapter: without it the host has no RGBB adapter to read the code")
     return jobs

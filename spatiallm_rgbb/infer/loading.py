@@ -23,6 +23,7 @@ from transformers import AutoModelForCausalLM, AutoTokenizer
 
 from ..adapter_io import CONFIG_NAME
 from ..models.registration import ensure_host_registered
+from ..train.checkpoint import ADAPTER_SUBDIR as TRAINED_ADAPTER_SUBDIR
 from ..train.lora import is_lora_bundle, load_lora_bundle
 from ..containers import is_wrapped, wrapped_host_or_none
 from ..hub_ids import check_model_path
@@ -129,11 +130,38 @@ def load_model(
         model.set_point_backbone_dtype(torch.float32)
     elif hasattr(model, "point_backbone"):
         model.point_backbone.to(torch.float32)
+    if adapter is None:
+        adapter = trained_adapter(path)
+        if adapter is not None:
+            _note(f"note: {path} was trained with spatiallm-rgbb train: its adapter {adapter} is applied")
     if adapter is not None:
         model = _apply_adapter(model, Path(adapter))
         model.to(dev)
+    else:
+        _refuse_dropped_rgbb(model, path)
     model.eval()
     return model, tokenizer
+
+
+def trained_adapter(model_path: PathLike) -> Optional[Path]:
+    """``MODEL/rgbb_adapter`` of a local folder written by ``spatiallm-rgbb train`` (output_dir or checkpoint)."""
+    candidate = Path(str(model_path)) / TRAINED_ADAPTER_SUBDIR
+    return candidate if (candidate / CONFIG_NAME).is_file() else None
+
+
+def _refuse_dropped_rgbb(model: nn.Module, path: str) -> None:
+    """A local folder whose weights hold ``rgbb.*`` tensors loaded without its adapter: say so, do not go on."""
+    if not Path(path).is_dir() or is_wrapped(model):
+        return
+    from ..recipe.outputs import rgbb_keys_in
+
+    keys = rgbb_keys_in(path)
+    if keys:
+        raise ValueError(
+            f"model {path}: its weights hold {len(keys)} rgbb.* tensors (trained with the RGBB plugin) but it has no "
+            f"{TRAINED_ADAPTER_SUBDIR}/ folder, and from_pretrained dropped them; pass --adapter (a save_adapter "
+            "folder of this run, e.g. from adapter_from_checkpoint)"
+        )
 
 
 def _apply_adapter(model: nn.Module, adapter: Path) -> nn.Module:
@@ -177,6 +205,7 @@ __all__ = [
     "find_host",
     "is_wrapped_model",
     "load_model",
+    "trained_adapter",
     "num_bins_of",
     "resolve_device",
     "resolve_dtype",
