@@ -166,9 +166,9 @@ def test_semantic_shift_alone_keeps_an_absent_groups_mlp_in_the_graph():
     from spatiallm_rgbb.method import SemanticShift
 
     torch.manual_seed(0)
-    shift = SemanticShift(9, alpha=0.5, delta_hidden=4, router_hidden=4, aux_hidden=4)
+    shift = SemanticShift(9, delta_hidden=4, router_hidden=4, aux_hidden=4)
     tokens, prototypes = torch.randn(5, 9), torch.randn(3, 9)
-    result = shift(tokens, prototypes, torch.tensor([True, False, True]))
+    result = shift(tokens, prototypes, torch.tensor([True, False, True]), alpha=0.5)
     (result.tokens.sum() + result.ratio_logits.sum()).backward()
     for name, p in shift.named_parameters():
         assert p.grad is not None, f"{name} left the autograd graph (absent group skipped?)"

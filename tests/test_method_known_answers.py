@@ -73,7 +73,7 @@ def set_mlp(seq: nn.Sequential, seed: int, scale: float = 1.0) -> None:
 def hand_set_shift(width: int = 7, seed: int = 0) -> SemanticShift:
     """A shift whose every MLP (deltas, router, ratio head) has seeded non-zero weights; the router routes
     non-uniformly (its last layer is not the zero initialisation)."""
-    shift = SemanticShift(width, alpha=0.25, delta_hidden=5, router_hidden=6, aux_hidden=4)
+    shift = SemanticShift(width, delta_hidden=5, router_hidden=6, aux_hidden=4)
     for k, mlp in enumerate(shift.deltas):
         set_mlp(mlp, seed + 10 + k)
     set_mlp(shift.router, seed + 20, scale=1.5)
@@ -183,7 +183,7 @@ def test_each_delta_lives_on_its_own_channel_block_with_its_own_mlp(present):
     width = 7
     shift = hand_set_shift(width)
     tokens, prototypes = _scene(width)
-    result = shift(tokens, prototypes, torch.tensor(present))
+    result = shift(tokens, prototypes, torch.tensor(present), alpha=0.25)
     blocks = [(0, 3), (3, 5), (5, 7)]  # by hand: 7 = 3 + 2 + 2
     expected = np_deltas(shift, prototypes.double().numpy(), present, blocks)
     np.testing.assert_allclose(result.deltas.detach().double().numpy(), expected, atol=1e-6, rtol=1e-5)
@@ -198,9 +198,9 @@ def test_router_residual_sign_and_alpha():
     w = np_softmax(np_mlp(shift.router, h))
     assert w.std(axis=0).max() > 0.1  # the hand-set router routes non-uniformly, token by token
     deltas = np_deltas(shift, prototypes.double().numpy(), present, [(0, 3), (3, 5), (5, 7)])
-    for alpha in (None, 0.0, 0.7):
+    for alpha in (0.25, 0.0, 0.7):
         result = shift(tokens, prototypes, torch.tensor(present), alpha=alpha)
-        scale = 0.25 if alpha is None else alpha  # None: the alpha given at construction
+        scale = alpha
         np.testing.assert_allclose(result.weights.detach().double().numpy(), w, atol=1e-6, rtol=1e-5)
         expected = h + scale * (w @ deltas)
         np.testing.assert_allclose(result.tokens.detach().double().numpy(), expected, atol=1e-5, rtol=1e-5)
@@ -219,7 +219,7 @@ def test_ratio_head_reads_block_means_then_block_norms():
     summary = np.array([d.mean() for d in own] + [np.linalg.norm(d) for d in own])
     assert summary[1] == 0.0 and summary[4] == 0.0  # the absent wall group
     expected = np_mlp(shift.ratio_head, summary)
-    result = shift(tokens, prototypes, torch.tensor(present))
+    result = shift(tokens, prototypes, torch.tensor(present), alpha=0.25)
     np.testing.assert_allclose(result.ratio_logits.detach().double().numpy(), expected, atol=1e-6, rtol=1e-5)
 
 
