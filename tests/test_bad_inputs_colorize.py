@@ -34,6 +34,7 @@ def files(tmp_path_factory):
     (d / "nan.txt").write_text(ROOM + "bbox_1=Bbox(chair,nan,1.0,0.5,0.0,0.5,0.5,1.0)\n")
     (d / "inf.txt").write_text("wall_0=Wall(0.0,0.0,0.0,inf,0.0,0.0,2.5,0.2)\n")
     (d / "bad.json").write_text("{not json")
+    (d / "latin1.txt").write_bytes("wall_0=Wall(0,0,0,1,0,0,2,0.1) # caf\xe9".encode("latin-1"))
     (d / "garbage.ply").write_bytes(b"this is not a ply file\n" * 4)
     os.symlink(pcd, d / "link.ply")
     (d / "folder.ply").mkdir()
@@ -65,6 +66,9 @@ CASES = {
     "out_folder_missing": (dict(out="no/such/dir/o.ply"), (), ("no/such/dir",)),
     "out_is_a_folder": (dict(out="folder.ply"), (), ("folder.ply", "folder")),
     "layout_missing": (dict(layout="missing.txt"), (), ("missing.txt",)),
+    "layout_is_a_ply": (dict(layout="scene.ply"), (), ("spatiallm-rgbb colorize: error: --layout", "scene.ply",
+                                                       "PLY point cloud")),
+    "layout_not_utf8": (dict(layout="latin1.txt"), (), ("--layout", "latin1.txt", "UTF-8", "byte")),
     "layout_nan": (dict(layout="nan.txt"), (), ("nan.txt", "line 3", "position_x", "NaN / inf")),
     "layout_inf": (dict(layout="inf.txt"), (), ("inf.txt", "line 1", "wall.bx")),
     "labels_short": (dict(layout=None), ("--labels", "{d}/short.npy"), ("10 labels",)),

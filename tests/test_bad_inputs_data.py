@@ -384,14 +384,14 @@ def test_train_data_bad_input(tokenizer, case):
 
 # -- synth and bench command arguments --------------------------------------------------------------------------
 SYNTH = {
-    "scenes_zero": (["--scenes", "0"], ["n_scenes", "0"]),
-    "scenes_negative": (["--scenes", "-3"], ["n_scenes", "-3"]),
+    "scenes_zero": (["--scenes", "0"], ["spatiallm-rgbb synth: error:", "--scenes", "0"]),
+    "scenes_negative": (["--scenes", "-3"], ["spatiallm-rgbb synth: error:", "--scenes", "-3"]),
     "scenes_not_int": (["--scenes", "many"], ["--scenes", "'many'"]),
-    "seed_negative": (["--seed", "-1"], ["seed", "-1"]),
-    "split_not_summing_to_one": (["--split", "0.5", "0.5", "0.5"], ["split", "summing to 1"]),
-    "split_negative": (["--split", "-0.5", "1.0", "0.5"], ["split"]),
+    "seed_negative": (["--seed", "-1"], ["spatiallm-rgbb synth: error:", "--seed", "-1"]),
+    "split_not_summing_to_one": (["--split", "0.5", "0.5", "0.5"], ["--split 0.5 0.5 0.5", "summing to 1"]),
+    "split_negative": (["--split", "-0.5", "1.0", "0.5"], ["spatiallm-rgbb synth: error:", "--split"]),
     "split_two_values": (["--split", "0.5", "0.5"], ["--split"]),
-    "density_zero": (["--points-per-m2", "0"], ["points_per_m2", "positive"]),
+    "density_zero": (["--points-per-m2", "0"], ["spatiallm-rgbb synth: error: --points_per_m2", "positive"]),
     "density_negative": (["--points-per-m2", "-5"], ["points_per_m2"]),
     "density_nan": (["--points-per-m2", "nan"], ["points_per_m2"]),
     "density_inf": (["--points_per_m2", "inf"], ["points_per_m2", "finite"]),
@@ -415,8 +415,8 @@ def test_synth_refuses_existing_dataset_without_overwrite(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     (out / "metadata.csv").write_text("scene_id\n")
-    assert_command_error([str(out), "--tiny", "--scenes", "1"], "already holds a dataset", "metadata.csv",
-                         main=synth_main)
+    assert_command_error([str(out), "--tiny", "--scenes", "1"], "spatiallm-rgbb synth: error:",
+                         "already holds a dataset", "metadata.csv", "--overwrite", main=synth_main)
 
 
 BENCH = {

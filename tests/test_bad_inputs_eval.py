@@ -322,3 +322,26 @@ def test_layout_file_not_utf8_names_file(tmp_path):
 def test_real_process_missing_pred_dir_exit_2_one_line(ev):
     """The same contract through a fresh interpreter running the console entry point (not only in-process)."""
     assert_command_error(ev.eval_argv(**{"--pred_dir": str(ev.root / "nope")}), "pred_dir", "nope", subprocess=True)
+
+
+@pytest.mark.slow  # a fresh interpreter imports torch and transformers (~13 s CPU)
+def test_closed_stdout_exits_quietly_after_writing_the_files(ev):
+    """``spatiallm-rgbb eval ... | head``: the reader goes away; the JSON and the plot are written, nothing on stderr,
+    exit code 141 (128 + SIGPIPE, as Unix tools report it)."""
+    import os
+    import subprocess
+    import sys
+
+    out_json, plot_dir = ev.root / "r.json", ev.root / "plots"
+    argv = [a for a in ev.eval_argv(**{"--json": str(out_json), "--plot_dir": str(plot_dir)}) if a != "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from spatiallm_rgbb.cli import main; sys.exit(main())", *argv],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+    )
+    proc.stdout.close()  # like `| head` that has read what it wanted
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == 141, err
+    assert "Traceback" not in err and "error" not in err.lower(), err
+    assert json.loads(out_json.read_text())["num_scenes"] == 2
+    assert (plot_dir / "f1_vs_iou.png").is_file()

@@ -102,6 +102,9 @@ ROWS = {
     "empty_ply": ("bad/empty.ply", "o.txt", (), "model", ("empty.ply",)),
     "model_missing": (SCENE, "o.txt", (), "bad/does_not_exist", ("does_not_exist",)),
     "model_no_config": (SCENE, "o.txt", (), "bad/no_config", ("config.json",)),
+    # a local-looking -m that does not exist: one line at once, no Hub retries (issue 18)
+    "model_local_path_missing": (SCENE, "o.txt", (), "bad/no_such_model",
+                                 ("spatiallm-rgbb infer: error: -m/--model_path", "no_such_model", "no such folder")),
     "model_garbage_config": (SCENE, "o.txt", (), "bad/garbage_config", ("garbage_config",)),
     "model_no_weights": (SCENE, "o.txt", (), "bad/no_weights", ("no_weights",)),
     "model_unknown_type": (SCENE, "o.txt", (), "bad/unknown_type", ("rgbb_never_registered", "--host_module")),
@@ -142,6 +145,8 @@ ROWS = {
                        ("nope_layout.txt",)),
     "layout_not_utf8": (SCENE, "o.txt", (*ADAPTER, "--layout", "{root}/bad/layout_latin1.txt"), "model",
                         ("layout_latin1.txt", "UTF-8")),
+    "layout_is_a_ply": (SCENE, "o.txt", (*ADAPTER, "--layout", "{root}/" + SCENE), "model",
+                        ("--layout", "PLY point cloud")),
     "box_margin_negative": (SCENE, "o.txt", (*ADAPTER, "--layout", "{root}/layout.txt", "--box_margin", "-0.1"),
                             "model", ("box_margin",)),
     "two_sources": (SCENE, "o.txt", (*ADAPTER, "--layout", "{root}/layout.txt", "--labels", "{root}/labels/scene.npy"),

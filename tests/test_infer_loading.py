@@ -177,3 +177,25 @@ def test_code_template_default_falls_back_to_the_model_folder(files, tmp_path, m
     assert seen == ["MODEL_TEMPLATE", "CWD_TEMPLATE"]
     rc = infer.main(["-p", cloud, "-o", str(tmp_path / "c.txt"), "-t", "nope.txt", *infer_args(model)])
     assert rc == 2 and "nope.txt" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("path,local", [
+    ("manycore-research/SpatialLM1.1-Qwen-0.5B", False), ("gpt2", False), ("org/name.v2", False),
+    ("./model", True), ("../model", True), ("/data/model", True), ("~/model", True), ("a/b/c", True),
+    ("out/", True), ("org/../name", True), ("C:\\models\\m", True),
+])
+def test_a_local_looking_model_path_is_told_from_a_hub_id(path, local):
+    from spatiallm_rgbb.hub_ids import looks_local
+
+    assert looks_local(path) is local
+
+
+def test_a_missing_local_model_path_fails_at_once_naming_the_flag(tmp_path):
+    import time
+
+    from spatiallm_rgbb.infer.loading import load_model
+
+    t0 = time.perf_counter()
+    with pytest.raises(FileNotFoundError, match="-m/--model_path .*nope.*no such folder"):
+        load_model(tmp_path / "nope")
+    assert time.perf_counter() - t0 < 5  # no Hub retries

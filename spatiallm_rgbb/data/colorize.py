@@ -30,6 +30,7 @@ import numpy as np
 from ..atomic_io import atomic_write_bytes
 from ..codes import GROUP_NAMES
 from ..layout import Layout
+from ..layout.text import read_layout_text
 from .groups import GroupLike, default_label_map, labels_to_groups, load_label_map, normalize_class_name, parse_precedence
 from .oracle import DEFAULT_BOX_MARGIN, DEFAULT_FLOOR_BAND, oracle_labels
 from .ply import cleanup as do_cleanup
@@ -161,8 +162,7 @@ def _read(pcd: str, label_property: Optional[str], labels: Optional[str], drop_n
 
 
 def _oracle_groups(pts: np.ndarray, layout_path: str, prec, box_margin: float, floor_band: float):
-    with open(layout_path, "r", encoding="utf-8") as f:
-        text = f.read()
+    text = read_layout_text(layout_path, "--layout")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # collected as notes below
         lay = Layout.from_text(text, source=layout_path)

@@ -25,6 +25,7 @@ import numpy as np
 
 from .groups import labels_to_groups, load_label_map
 from .lift import View, lift_views
+from ..layout.text import read_layout_text
 from .oracle import DEFAULT_BOX_MARGIN, oracle_from_text
 from .target import target_groups_from_indices, target_groups_from_point_map
 from .voxel import voxel_lookup
@@ -149,13 +150,7 @@ def target_groups(points: np.ndarray, path: str, group: str, voxel_size: float) 
 
 
 def _layout_groups(points: np.ndarray, path: str, precedence, box_margin: float) -> Tuple[np.ndarray, List[str]]:
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"layout file not found: {path}")
-    try:
-        with open(path, "r", encoding="utf-8") as f:
-            text = f.read()
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not a UTF-8 layout text file ({exc.reason} at byte {exc.start})") from None
+    text = read_layout_text(path, "--layout")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = oracle_from_text(points, text, source=path, precedence=precedence, box_margin=box_margin)

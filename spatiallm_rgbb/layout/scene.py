@@ -16,7 +16,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .entities import Bbox, Door, Opening, ParseWarning, Wall, Window, box_corners, rotation_z
-from .text import LayoutParseError, parse_entities
+from .text import parse_entities, read_layout_text
 
 
 @dataclass
@@ -53,15 +53,7 @@ class Layout:
         a malformed line with ``strict=True``).
         """
         path = os.fspath(path)
-        with open(path, "rb") as fh:
-            raw = fh.read()
-        try:
-            text = raw.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise LayoutParseError(
-                f"layout file {path!r} is not UTF-8 text (byte {exc.start}: {exc.reason})", source=path
-            ) from None
-        return cls.from_text(text, source=str(path), warn=warn, strict=strict)
+        return cls.from_text(read_layout_text(path), source=str(path), warn=warn, strict=strict)
 
     def to_text(self) -> str:
         """SpatialLM's text: walls, doors, windows, boxes, one per line, joined by newlines."""

@@ -35,6 +35,7 @@ Errors (the documented ones; nothing else is raised for any ``str`` input):
 
 from __future__ import annotations
 
+import os
 import warnings
 from typing import Optional
 
@@ -57,6 +58,30 @@ class LayoutParseError(ValueError):
     ) -> None:
         super().__init__(message)
         self.source, self.line_number, self.line, self.reason = source, line_number, line, reason
+
+
+def read_layout_text(path, flag: Optional[str] = None) -> str:
+    """The text of a layout ``.txt`` file (UTF-8), every error naming the file (and ``flag``, a command's option).
+
+    Raises:
+        FileNotFoundError: no such file.
+        LayoutParseError: not UTF-8 text; with ``flag`` (a command's input) also a PLY point cloud given where a
+            layout belongs (the lenient API reads such a file as text whose lines do not parse).
+    """
+    path = os.fspath(path)
+    where = f"{flag} {path}" if flag else f"layout file {path!r}"
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{where}: no such file")
+    with open(path, "rb") as fh:
+        raw = fh.read()
+    if flag and (raw[:4] == b"ply\n" or raw[:5] == b"ply\r\n"):
+        raise LayoutParseError(f"{where}: is a PLY point cloud, not a layout text file (wall_0=Wall(...) lines)",
+                               source=path)
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise LayoutParseError(f"{where}: is not UTF-8 layout text (byte {exc.start}: {exc.reason})",
+                               source=path) from None
 
 
 def _parse_line(line: str, wall_ids: set[int]) -> tuple[object, list[str]]:

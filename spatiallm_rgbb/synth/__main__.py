@@ -11,7 +11,7 @@ import sys
 import time
 
 from .config import SceneConfig
-from .dataset import write_dataset
+from .dataset import existing_dataset, write_dataset
 
 
 def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -33,24 +33,40 @@ def register(subparsers) -> argparse.ArgumentParser:
     return add_arguments(p)
 
 
+PROG = "spatiallm-rgbb synth"
+
+
+def _error(message: str) -> int:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    return 2
+
+
 def run(a: argparse.Namespace) -> int:
-    """Write the dataset; prints a summary; returns 0, or 2 on bad input."""
+    """Write the dataset; prints a summary; returns 0, or 2 on bad input (one ``error:`` line naming the flag)."""
     cfg = SceneConfig.tiny() if a.tiny else SceneConfig.default()
     if a.points_per_m2 is not None:
         try:
             cfg = cfg.replace(points_per_m2=a.points_per_m2)
         except ValueError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+            return _error(f"--points_per_m2 {a.points_per_m2}: {exc}")
+    if a.scenes < 1:
+        return _error(f"--scenes must be a positive number of scenes, got {a.scenes}")
+    if a.seed < 0:
+        return _error(f"--seed must be a non-negative integer, got {a.seed}")
     if os.path.exists(a.out_dir) and not os.path.isdir(a.out_dir):
-        print(f"error: output folder {a.out_dir!r} is an existing file; give a folder path", file=sys.stderr)
-        return 2
+        return _error(f"output folder {a.out_dir!r} is an existing file; give a folder path")
+    existing = existing_dataset(a.out_dir)
+    if existing and not a.overwrite:
+        return _error(f"{a.out_dir} already holds a dataset ({', '.join(p.name for p in existing)}); pass --overwrite "
+                      "to replace it or choose an empty folder")
     t0 = time.perf_counter()
     try:
         rows = write_dataset(a.out_dir, a.scenes, a.seed, cfg, split=tuple(a.split), overwrite=a.overwrite)
     except (FileExistsError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        message = str(exc)
+        if "split" in message:
+            message = f"--split {' '.join(str(v) for v in a.split)}: {message}"
+        return _error(message)
     n = sum(int(r["num_points"]) for r in rows)
     print(f"wrote {len(rows)} scenes ({n} points) to {a.out_dir} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -120,6 +120,12 @@ def write_scene(out_dir: PathLike, sid: str, scene: Scene) -> None:
     np.save(out / "instances" / f"{sid}.npy", scene.instances.astype(np.int64))
 
 
+def existing_dataset(out_dir: PathLike) -> list[Path]:
+    """The dataset files (``metadata.csv``, ``split.csv``) already in ``out_dir``: writing there needs overwrite."""
+    out = Path(out_dir)
+    return [p for p in (out / "metadata.csv", out / "split.csv") if p.exists()]
+
+
 def write_dataset(
     out_dir: PathLike,
     n_scenes: int,
@@ -150,7 +156,7 @@ def write_dataset(
         raise TypeError(f"config must be a SceneConfig or None, got {type(cfg).__name__}")
     splits = assign_splits(int(n_scenes), int(seed), split)
     out = Path(out_dir)
-    existing = [p for p in (out / "metadata.csv", out / "split.csv") if p.exists()]
+    existing = existing_dataset(out)
     if existing and not overwrite:
         raise FileExistsError(f"{out} already holds a dataset ({', '.join(p.name for p in existing)}); "
                               "pass overwrite=True or choose an empty folder")

@@ -30,15 +30,15 @@ from ..data.ply import read_point_cloud
 from ..data.preprocess import DEFAULT_NUM_BINS, grid_size_for
 from ..data.sources import SemanticSource, scene_groups
 from ..layout import Layout
+from ..layout.text import read_layout_text
 from .scene import log_cloud, log_layout
 
 APP_ID = "spatiallm_rgbb"
 
 
-def read_layout(path: str) -> Layout:
+def read_layout(path: str, flag: str) -> Layout:
     """A metric layout file (unparsable lines warn; NaN / inf numbers are refused)."""
-    with open(path, "r", encoding="utf-8") as f:
-        text = f.read()
+    text = read_layout_text(path, flag)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         lay = Layout.from_text(text, source=path)
@@ -79,8 +79,8 @@ def visualize(args: argparse.Namespace) -> Dict[str, int]:
     if args.radius <= 0 or not np.isfinite(args.radius):
         raise ValueError(f"--radius must be a positive number of metres, got {args.radius}")
     source = _source(args)
-    gt = read_layout(args.layout) if args.layout else None
-    pred = read_layout(args.pred) if args.pred else None
+    gt = read_layout(args.layout, "--layout") if args.layout else None
+    pred = read_layout(args.pred, "--pred") if args.pred else None
     cloud = read_point_cloud(args.point_cloud, label_property=args.label_property,
                              labels_path=args.labels if source.kind == "labels" else None,
                              nonfinite="drop")  # for viewing, NaN / inf rows are dropped with a warning line
