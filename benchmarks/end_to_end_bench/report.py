@@ -1,0 +1,187 @@
+"""The report: the issue's JSON keys assembled from the unit results, the goals, and the text tables."""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Optional
+
+from .constants import GOALS, RECIPES
+
+
+def latest_results(lines: List[Dict[str, Any]]) -> Dict[str, Dict[str, Any]]:
+    """Unit id -> its result: the finished one, else the last progress line (marked ``partial``)."""
+    done: Dict[str, Dict[str, Any]] = {}
+    progress: Dict[str, Dict[str, Any]] = {}
+    for line in lines:
+        if line.get("skipped"):
+            continue
+        if line.get("progress"):
+            progress[line["id"]] = {**line, "result": {**line["result"], "partial": True}}
+        else:
+            done[line["id"]] = line
+    return {**{k: v for k, v in progress.items() if k not in done}, **done}
+
+
+def _r(x: Optional[float], n: int = 4) -> Optional[float]:
+    return None if x is None else round(float(x), n)
+
+
+def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, Any]:
+    """The issue's keys from the unit results: ``infer``, ``infer_peak_ratio``, ``train``, plus per-encoder
+    inference, the ``infer`` command, and every unit's summary."""
+    units = latest_results(lines)
+    by_encoder: Dict[str, Dict[str, Any]] = {}
+    cli: Dict[str, Any] = {}
+    train: Dict[str, Any] = {}
+    train_by_encoder: Dict[str, Dict[str, Any]] = {}
+    def order(item):
+        u = item[1]["unit"]
+        return (u["kind"], u["encoder"], int(u.get("tokens", 0)), u.get("recipe", ""))
+
+    for uid, line in sorted(units.items(), key=order):
+        u, res = line["unit"], line["result"]
+        s = res["summary"]
+        partial = bool(res.get("partial") or res.get("stopped"))
+        if u["kind"] == "infer":
+            enc = by_encoder.setdefault(u["encoder"], {"tokens": {}, "peak_ratio": None})
+            for t, row in s["tokens"].items():
+                if t not in enc["tokens"] or int(u["tokens"]) == int(t):  # a token count's own unit wins
+                    enc["tokens"][t] = {"ratio": _r(row["ratio"]), "floor": _r(row["floor"]),
+                                        "iqr": [_r(x) for x in row["iqr"]], "wall_s": _r(row["wall_s"], 1),
+                                        "wrapped_wall_s": _r(row["wrapped_wall_s"], 1),
+                                        "ratio_to_floor": _r(row["ratio_to_floor"]),
+                                        "encoder_share": _r(row["encoder_share"]), "wall_ratio": _r(row["wall_ratio"]),
+                                        "n": row["n"], "points": u["points"], "partial": partial,
+                                        "from_unit": uid}
+            if enc["peak_ratio"] is None:  # the shortest decode's unit (the units come sorted by token count)
+                enc.update(peak_ratio=_r(s["peak_ratio"]), rss_peak_ratio=_r(s["rss_peak_ratio"]),
+                           prefill_ratio=_r(s["prefill_ratio"]), unwrapped_peak_bytes=s["unwrapped_peak_bytes"],
+                           encoder_calls_wrapped=s["encoder_calls_wrapped"],
+                           encoder_calls_unwrapped=s["encoder_calls_unwrapped"],
+                           foreground_fraction=_r(res.get("input", {}).get("foreground_fraction")))
+        elif u["kind"] == "cli":
+            cli[u["encoder"]] = {k: (_r(v) if isinstance(v, float) else v) for k, v in s.items()}
+            cli[u["encoder"]]["partial"] = partial
+        else:
+            auto = s["variants"].get("auto", {})
+            row = {"step_ratio": _r(auto.get("step_ratio")), "step_floor": _r(s["floor"]),
+                   "peak_ratio": _r(auto.get("peak_ratio")), "trainable": auto.get("trainable"),
+                   "iqr": [_r(x) for x in auto.get("iqr", [None, None])],
+                   "ratio_to_floor": _r(auto.get("ratio_to_floor")), "encoder_share": _r(s["encoder_share"]),
+                   "wall_ratio": _r(auto.get("wall_ratio")), "unwrapped_step_s": _r(s["unwrapped_step_s"], 1),
+                   "unwrapped_step_wall_s": _r(s["unwrapped_step_wall_s"], 1),
+                   "unwrapped_peak_bytes": s["unwrapped_peak_bytes"], "host_trainable": s["host_trainable"],
+                   "optimizer": auto.get("optimizer"), "optimizer_groups": auto.get("optimizer_groups"),
+                   "n": auto.get("n"), "points": u["points"], "partial": partial,
+                   "variants": {v: {"step_ratio": _r(x["step_ratio"]), "iqr": [_r(y) for y in x["iqr"]],
+                                    "ratio_to_floor": _r(x["ratio_to_floor"]), "peak_ratio": _r(x["peak_ratio"]),
+                                    "trainable": x["trainable"], "n": x["n"],
+                                    "encoder_backward_s": _r(x["encoder_backward_s"], 2)}
+                                for v, x in s["variants"].items() if v != "auto"}}
+            train_by_encoder.setdefault(u["encoder"], {})[u["recipe"]] = row
+    primary_enc = primary if primary in by_encoder else next(iter(by_encoder), None)
+    train = train_by_encoder.get(primary, next(iter(train_by_encoder.values()), {}))
+    train = {r: train[r] for r in RECIPES if r in train}
+    return {
+        "infer": by_encoder.get(primary_enc, {}).get("tokens", {}) if primary_enc else {},
+        "infer_peak_ratio": by_encoder.get(primary_enc, {}).get("peak_ratio") if primary_enc else None,
+        "infer_encoder": primary_enc,
+        "infer_by_encoder": by_encoder,
+        "infer_command": cli,
+        "train": train,
+        "train_by_encoder": train_by_encoder,
+        "unit_summaries": {uid: {"unit": line["unit"], "summary": line["result"]["summary"],
+                                 "partial": bool(line["result"].get("partial") or line["result"].get("stopped")),
+                                 "seconds": line["result"].get("seconds")} for uid, line in sorted(units.items())},
+    }
+
+
+def evaluate_goals(report: Dict[str, Any], device: str) -> List[Dict[str, Any]]:
+    """The issue's item 3: CPU ratios within 5 % of their floor, peak <= 1.10; GPU absolute limits."""
+    out = []
+    cuda = device.startswith("cuda")
+    g = GOALS["cuda" if cuda else "cpu"]
+
+    def add(what, value, limit, **extra):
+        if value is None:
+            return
+        out.append({"goal": what, "value": value, "limit": round(limit, 4), "met": bool(value <= limit), **extra})
+
+    for enc, e in report["infer_by_encoder"].items():
+        for t, row in e["tokens"].items():
+            if cuda:
+                if t == "600":
+                    add(f"infer {enc} {t} tokens <= {g['infer_600']}", row["ratio"], g["infer_600"])
+            elif row["floor"] is not None:
+                add(f"infer {enc} {t} tokens within 5% of floor", row["ratio"], g["infer_within_floor"] * row["floor"],
+                    floor=row["floor"])
+        add(f"infer {enc} peak <= {g['peak']}", e.get("peak_ratio"), g["peak"])
+    for enc, recipes in report["train_by_encoder"].items():
+        for recipe, row in recipes.items():
+            rows = [("auto", row["step_ratio"], row["peak_ratio"])] + [
+                (v, x["step_ratio"], x["peak_ratio"]) for v, x in row["variants"].items()]
+            for v, step, peak in rows:
+                name = f"train {enc} {recipe}" + ("" if v == "auto" else f" [{v}]")
+                if cuda:
+                    add(f"{name} step <= {g['step']}", step, g["step"])
+                else:
+                    add(f"{name} step within 5% of floor", step, g["step_within_floor"] * row["step_floor"],
+                        floor=row["step_floor"])
+                add(f"{name} peak <= {g['peak']}", peak, g["peak"])
+    return out
+
+
+def _f(x: Optional[float], fmt: str = "{:.3f}") -> str:
+    return "n/a" if x is None else fmt.format(x)
+
+
+def _iqr(iqr) -> str:
+    if not iqr or iqr[0] is None:
+        return ""
+    return f" [{iqr[0]:.3f}-{iqr[1]:.3f}]"
+
+
+VARIANT_NAMES = {"nograd": "`prototype_grad=\"never\"`", "codefrozen": "`train_code_stem=False`"}
+
+
+def table_lines(report: Dict[str, Any]) -> List[str]:
+    """The user-facing table (markdown): per-scene latency, step time and memory per recipe, each beside its floor."""
+    lines = ["| what (median wrapped / unwrapped, paired repeats [IQR]) | ratio | floor 1 + f*e | unwrapped | peak memory |",
+             "|---|---|---|---|---|"]
+    for enc, e in report["infer_by_encoder"].items():
+        for t in sorted(e["tokens"], key=int):
+            row = e["tokens"][t]
+            lines.append(f"| one scene, {row['points'] // 1000}k points, prefill + {t} new tokens, {enc} | "
+                         f"{_f(row['ratio'])}{_iqr(row['iqr'])} (n={row['n']}{', partial' if row['partial'] else ''}) | "
+                         f"{_f(row['floor'])} (e={_f(row['encoder_share'], '{:.2f}')}) | {_f(row['wall_s'], '{:.0f}')} s wall | "
+                         f"{_f(e.get('peak_ratio'))} |")
+    for enc, c in report["infer_command"].items():
+        lines.append(f"| `spatiallm-rgbb infer`, {enc}, per scene ({c['tokens']} new tokens; model load apart: "
+                     f"{_f(c['model_load_wall_s'], '{:.0f}')} s unwrapped, {_f(c['wrapped_model_load_wall_s'], '{:.0f}')} s "
+                     f"wrapped) | {_f(c['ratio'])}{_iqr(c['iqr'])} (n={c['n']}) | | "
+                     f"{_f(c['per_scene_wall_s'], '{:.0f}')} s wall | |")
+    for enc, recipes in report["train_by_encoder"].items():
+        for recipe, row in recipes.items():
+            tr = row["trainable"] or {}
+            lines.append(f"| Trainer step, `{recipe}`, {enc}, {row['points'] // 1000}k points (plugin params trained: "
+                         f"{tr.get('plugin_trainable', 'n/a'):,}) | {_f(row['step_ratio'])}{_iqr(row['iqr'])} "
+                         f"(n={row['n']}{', partial' if row['partial'] else ''}) | {_f(row['step_floor'])} "
+                         f"(e={_f(row['encoder_share'], '{:.2f}')}) | {_f(row['unwrapped_step_s'], '{:.0f}')} s | "
+                         f"{_f(row['peak_ratio'])} |")
+            for v, x in row["variants"].items():
+                lines.append(f"| ... with {VARIANT_NAMES.get(v, v)} (plugin params trained: "
+                             f"{(x['trainable'] or {}).get('plugin_trainable', 'n/a'):,}) | {_f(x['step_ratio'])}"
+                             f"{_iqr(x['iqr'])} | {_f(row['step_floor'])} | | {_f(x['peak_ratio'])} |")
+    return lines
+
+
+def summary_lines(report: Dict[str, Any]) -> List[str]:
+    m = report["machine"]
+    lines = [report.get("command", ""), report.get("note", ""),
+             f"device {report['device']}; machine {m.get('cpu_model')}, {m.get('logical_cores')} cores, torch "
+             f"{m.get('torch')}, {m.get('torch_threads')} thread(s); load average at start {m.get('load_average_at_start')}, "
+             f"at end {m.get('load_average_at_end')}; time basis {report['time_basis']}", ""]
+    lines += table_lines(report)
+    lines += ["", f"goals ({sum(g['met'] for g in report['goals'])}/{len(report['goals'])} met):"]
+    for g in report["goals"]:
+        lines.append(f"  {'MET ' if g['met'] else 'MISS'} {g['goal']}: {g['value']:.3f} (limit {g['limit']:.3f})")
+    return lines
