@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Union
@@ -79,16 +80,23 @@ model = spatiallm_rgbb.wrap(model, adapter="path/to/this/folder")  # or a Hub id
 """
 
 
-def save_adapter(model: nn.Module, directory: PathLike, include_projector: bool = False) -> Path:
+def save_adapter(model: nn.Module, directory: PathLike, include_projector: bool = False,
+                 host_saved: bool = False) -> Path:
     """Write the adapter of a wrapped model to ``directory`` (created, with its parents, if missing), atomically.
 
     Args:
         model: a model wrapped with :func:`spatiallm_rgbb.wrap` (PEFT / DDP containers are looked through).
         directory: output folder; other files in it are kept.
         include_projector: also save the host's projector weights.
+        host_saved: the caller saves the host's weights beside the adapter (a Trainer checkpoint, a recipe's
+            ``output_dir``): no warning when they changed since ``wrap``.
 
     Returns:
         The directory path.
+
+    Warns:
+        UserWarning (once per wrapped model): host weights changed since ``wrap`` (a full fine-tune): the adapter
+        alone does not reproduce this model; save the host too.
     """
     from safetensors.torch import save_file
 
@@ -96,6 +104,8 @@ def save_adapter(model: nn.Module, directory: PathLike, include_projector: bool 
         raise TypeError(f"include_projector must be True or False, got {type(include_projector).__name__}")
     host = find_wrapped_host(model)
     plugin = getattr(host, PLUGIN_ATTR)
+    if not host_saved:
+        _warn_if_host_changed(plugin, include_projector)
     out = Path(directory)
     out.parent.mkdir(parents=True, exist_ok=True)
     tensors: Dict[str, torch.Tensor] = {
@@ -123,6 +133,22 @@ def save_adapter(model: nn.Module, directory: PathLike, include_projector: bool 
         if not keep_card:
             (tmp / MODEL_CARD_NAME).write_text(_model_card(meta))
     return out
+
+
+def _warn_if_host_changed(plugin: nn.Module, include_projector: bool) -> None:
+    skip = (plugin.config.projector_attr + ".",) if include_projector else ()
+    changed = plugin.changed_host_weights(skip)
+    if not changed or plugin._warned_host_changed:
+        return
+    plugin._warned_host_changed = True
+    shown = ", ".join(changed[:3]) + (", ..." if len(changed) > 3 else "")
+    warnings.warn(
+        f"save_adapter: {len(changed)} host weight tensors changed since wrap ({shown}): a full fine-tune; the "
+        "adapter alone does not reproduce this model in a fresh host. Save the host too (model.save_pretrained(dir), "
+        "then wrap(AutoModelForCausalLM.from_pretrained(dir), adapter=...)), or train the adapter with frozen host "
+        "weights (spatiallm_rgbb.train.apply_freezing / apply_lora)",
+        UserWarning, stacklevel=3,
+    )
 
 
 @dataclass

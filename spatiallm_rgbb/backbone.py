@@ -139,6 +139,7 @@ def swap_backbone(
         cfg = RGBBConfig.from_dict({**plugin_config.to_dict(), "backbone_adapter": name})
         plugin = attach(model, cfg)
         dropped = load_plugin_state(model, plugin, saved_state, source="the adapter before swap_backbone", strict=False)
+        plugin.remember_host_weights(model)
         if dropped:
             warnings.warn(
                 f"swap_backbone: the RGBB adapter's widths changed; re-initialised {dropped}", stacklevel=2

@@ -7,7 +7,8 @@ Parameter names (``rgbb.code_stem.weight``, ``rgbb.shift.deltas.*``, ``rgbb.shif
 
 from __future__ import annotations
 
-from typing import Optional
+import weakref
+from typing import List, Optional, Sequence
 
 import torch
 from torch import nn
@@ -58,6 +59,27 @@ class RGBBAdapterModule(nn.Module):
         )
         self.state = CallState()
         self.hooks = HookRuntime()
+        self._host_weights: List[tuple] = []  # (name, weakref to the parameter, its version counter at wrap)
+        self._warned_host_changed = False
+
+    def remember_host_weights(self, host: nn.Module) -> None:
+        """Note the in-place version counter of every host parameter (``wrap`` calls it once the adapter is loaded).
+
+        Optimizer steps, ``copy_`` and ``load_state_dict`` bump a parameter's counter; dtype and device moves do not
+        (their values stay the host's). Weak references: a swapped-out encoder is freed as before.
+        """
+        prefix = PLUGIN_ATTR + "."
+        self._host_weights = [(n, weakref.ref(p), p._version) for n, p in host.named_parameters()
+                              if not n.startswith(prefix)]
+
+    def changed_host_weights(self, skip_prefixes: Sequence[str] = ()) -> List[str]:
+        """Names (as at wrap time) of the host parameters changed in place since :meth:`remember_host_weights`."""
+        changed = []
+        for name, ref, version in self._host_weights:
+            p = ref()
+            if p is not None and p._version != version and not name.startswith(tuple(skip_prefixes)):
+                changed.append(name)
+        return changed
 
     def set_trainable(self, enabled: bool = True) -> None:
         """``requires_grad = enabled`` on every plugin parameter, except the stem's code columns when the config

@@ -2,7 +2,10 @@
 
 Build the tiny SpatialLM-compatible host, wrap it in one line, colour a small room from its layout (oracle RGBB),
 run a forward, a few stock ``transformers.Trainer`` steps printing each loss term, generate, then save the
-adapter and reload it into a fresh host and check the logits match.
+adapter and reload it into a fresh host and check the logits match. ``--save_model DIR`` also writes a folder that
+``spatiallm-rgbb infer -m DIR`` takes as it is: the trained host and its tokenizer (``save_pretrained``), the code
+template the prompts used (``code_template.txt``), the adapter (``rgbb_adapter/``, applied by ``infer``) and the
+room (``room.ply``, with open3d). Four steps on random weights write layout-shaped text, not a useful layout.
 
 Run with ``spatiallm-rgbb quickstart`` or ``python examples/quickstart.py``.
 """
@@ -29,12 +32,14 @@ QUICKSTART_LAMBDAS = {"lambda_ratio": 0.05, "lambda_budget": 0.05, "lambda_entro
 
 
 def run_quickstart(
-    out_dir: Optional[str] = None, steps: int = 4, seed: int = 0, verbose: bool = True, threads: Optional[int] = 1
+    out_dir: Optional[str] = None, steps: int = 4, seed: int = 0, verbose: bool = True, threads: Optional[int] = 1,
+    save_model: Optional[str] = None,
 ) -> dict:
     """Run the quickstart; returns what it measured (losses per step, max logit difference after reload, ...).
 
     ``out_dir``: where the Trainer output and the adapter go; None: a temporary folder, removed at the end
     (``adapter_dir`` in the result then names a folder that no longer exists).
+    ``save_model``: also write a folder ``spatiallm-rgbb infer -m`` takes (see the module docstring).
     ``threads``: torch intra-op threads (1 by default: the tiny model is fastest on one thread, and on a busy
     machine several threads spin-wait); None leaves torch's setting alone.
     """
@@ -45,13 +50,15 @@ def run_quickstart(
     torch.manual_seed(seed)
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="rgbb_quickstart_"))
     try:
-        return _run(out, steps, seed, say, t0, keep=out_dir is not None)
+        result = _run(out, steps, seed, say, t0, keep=out_dir is not None, save_model=save_model)
+        say(f"done in {result['seconds']:.1f} s")
+        return result
     finally:
         if out_dir is None:
             shutil.rmtree(out, ignore_errors=True)
 
 
-def _run(out: Path, steps: int, seed: int, say, t0: float, keep: bool) -> dict:
+def _run(out: Path, steps: int, seed: int, say, t0: float, keep: bool, save_model: Optional[str] = None) -> dict:
     """The quickstart's steps (see the module docstring); ``out`` exists and is the caller's to clean up.
 
     One straight script of six numbered steps, kept in one function so it reads like the README (over 80 lines).
@@ -109,24 +116,50 @@ def _run(out: Path, steps: int, seed: int, say, t0: float, keep: bool) -> dict:
     text = tokenizer.decode(generated[0, prompt_len:], skip_special_tokens=True)
     say(f"generated: {text!r}")
 
-    # 6. save the adapter, reload it into a fresh host, compare logits
-    adapter_dir = save_adapter(model, out / "adapter")
+    # 6. save the adapter, reload it into a fresh host, compare logits. The Trainer trained the host's own weights
+    #    too (a full fine-tune), so the adapter alone does not reproduce the model: the fresh host first gets the
+    #    trained host weights (in real work: model.save_pretrained beside the adapter)
+    adapter_dir = save_adapter(model, out / "adapter", host_saved=True)
     fresh, _ = build_reference_host("tiny", tokenizer=tokenizer, seed=seed)
+    host_weights = {k: v for k, v in model.state_dict().items() if not k.startswith("rgbb.")}
     with torch.no_grad():
-        # the host's own weights changed during training too; copy them, then restore the adapter alone
-        fresh.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("rgbb.")})
+        fresh.load_state_dict(host_weights)
     wrap(fresh, adapter=adapter_dir)
     with torch.no_grad():
         a = model(**prompt, point_clouds=sample["point_clouds"][None]).logits
         b = fresh(**prompt, point_clouds=sample["point_clouds"][None]).logits
     diff = float((a - b).abs().max())
     where = adapter_dir if keep else "a temporary folder (removed at the end; --out keeps it)"
-    say(f"saved adapter to {where} ({sorted(p.name for p in adapter_dir.iterdir())}); reload max |dlogit| {diff:.2e}")
+    say(f"saved adapter to {where} ({sorted(p.name for p in adapter_dir.iterdir())}); reload max |dlogit| {diff:.2e}"
+        " (host weights copied first: the Trainer trained them too)")
+    if save_model is not None:
+        _save_for_infer(Path(save_model), model, host_weights, tokenizer, room, say)
     unwrap(model)
     elapsed = time.perf_counter() - t0
-    say(f"done in {elapsed:.1f} s")
     return {"history": history, "reload_max_abs_diff": diff, "generated": text, "adapter_dir": str(adapter_dir),
             "adapter_files": sorted(p.name for p in adapter_dir.iterdir()), "seconds": elapsed}
+
+
+def _save_for_infer(folder: Path, model, host_weights: dict, tokenizer, room, say) -> None:
+    """A folder ``spatiallm-rgbb infer -m`` takes as it is (see the module docstring)."""
+    from .train.checkpoint import ADAPTER_SUBDIR
+
+    folder.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(str(folder), state_dict=host_weights)  # the host alone; the adapter goes beside it
+    tokenizer.save_pretrained(str(folder))
+    (folder / "code_template.txt").write_text("")  # the prompts above carried no reference code
+    save_adapter(model, folder / ADAPTER_SUBDIR, host_saved=True)
+    cloud = "-p ROOM.ply"
+    try:
+        from .data.ply import write_point_cloud
+
+        write_point_cloud(str(folder / "room.ply"), room.points, colors=room.colors)
+        cloud = f"-p {folder / 'room.ply'} --layout {folder / 'room_layout.txt'}"
+        (folder / "room_layout.txt").write_text(room.layout_text + "\n")
+    except ImportError:  # open3d ([io]) not installed: no PLY
+        pass
+    say(f"saved a model folder for infer to {folder}: spatiallm-rgbb infer {cloud} -o {folder / 'room_pred.txt'} "
+        f"-m {folder} --max_new_tokens 64 (four steps on random weights: expect layout-shaped text, not a useful layout)")
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -137,10 +170,14 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=4, help="Trainer steps")
     p.add_argument("--seed", type=int, default=0, help="seed of the host's weights, the room and the Trainer")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the tiny model is fastest on 1)")
+    p.add_argument("--save_model", default=None,
+                   help="also write a folder for 'spatiallm-rgbb infer -m FOLDER': the trained host, its tokenizer, "
+                        "code_template.txt, rgbb_adapter/ and the room as room.ply")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the quickstart; exit code 0 when the reloaded adapter gives identical logits, else 1."""
-    result = run_quickstart(args.out, steps=args.steps, seed=args.seed, threads=args.threads)
+    result = run_quickstart(args.out, steps=args.steps, seed=args.seed, threads=args.threads,
+                            save_model=args.save_model)
     return 0 if result["reload_max_abs_diff"] == 0.0 else 1

@@ -103,6 +103,7 @@ def wrap(
         except Exception:
             unwrap(model)
             raise
+    plugin.remember_host_weights(model)  # save_adapter warns when a full fine-tune changed them
     return model
 
 

@@ -242,3 +242,30 @@ def test_the_adapter_json_reader_raises_only_documented_errors(tmp_path):
         rgbb.RGBBConfig(**saved.config.to_dict())
 
     check()
+
+
+def test_save_adapter_warns_once_when_host_weights_changed_since_wrap(tmp_path):
+    """A full fine-tune changes the host: the adapter alone no longer reproduces the model, and save_adapter says so
+    (once per wrapped model); dtype moves and training the plugin alone stay silent."""
+    import warnings
+
+    import spatiallm_rgbb as rgbb
+    from spatiallm_rgbb.models.reference import build_reference_host
+
+    model, _ = build_reference_host("tiny", seed=0)
+    rgbb.wrap(model)
+    with torch.no_grad():
+        rgbb.get_plugin(model).code_stem.weight.add_(0.1)  # the plugin's own weights: no warning
+    model.to(torch.bfloat16).float()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rgbb.save_adapter(model, tmp_path / "a")
+    opt = torch.optim.SGD([p for n, p in model.named_parameters() if n.startswith("model.")], lr=0.1)
+    for p in opt.param_groups[0]["params"]:
+        p.grad = torch.ones_like(p)
+    opt.step()
+    with pytest.warns(UserWarning, match="host weight tensors changed since wrap.*Save the host too"):
+        rgbb.save_adapter(model, tmp_path / "b")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rgbb.save_adapter(model, tmp_path / "c")  # once per wrapped model

@@ -202,3 +202,25 @@ def test_warnings_are_one_line_and_keep_a_progress_bar_intact(monkeypatch, capsy
     lines = [ln for ln in err.replace("\r", "\n").splitlines() if "warning:" in ln]
     assert lines == [f"warning: scene {i}: something to note" for i in range(3)], err
     assert "UserWarning" not in err and ".py:" not in err
+
+
+@pytest.mark.slow
+def test_quickstart_save_model_is_a_ready_infer_folder(tmp_path, capsys):
+    """``quickstart --save_model DIR`` writes what ``infer -m DIR`` takes as it is (host, tokenizer, code template,
+    rgbb_adapter/, the room), and the command it prints runs."""
+    pytest.importorskip("open3d")
+    import shlex
+
+    from spatiallm_rgbb.quickstart import run_quickstart
+
+    folder = tmp_path / "qs"
+    run_quickstart(None, steps=1, save_model=str(folder))
+    out = capsys.readouterr().out
+    assert {"config.json", "model.safetensors", "tokenizer.json", "code_template.txt", "rgbb_adapter",
+            "room.ply"} <= {p.name for p in folder.iterdir()}
+    line = next(ln for ln in out.splitlines() if "spatiallm-rgbb infer" in ln)
+    argv = shlex.split(line.split("spatiallm-rgbb ", 1)[1].split(" (")[0])
+    assert argv[0] == "infer"
+    argv = [a if a != "64" else "8" for a in argv[1:]] + ["--greedy", "--device", "cpu"]
+    assert cli.main(["infer", *argv]) == 0
+    assert (folder / "room_pred.txt").is_file()

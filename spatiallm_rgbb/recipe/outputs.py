@@ -47,7 +47,7 @@ def save_final_adapter(model: Any, output_dir: Path) -> Path:
     """``output_dir/rgbb_adapter/`` (with the projector) beside the final model."""
     from ..adapter_io import save_adapter
 
-    return save_adapter(model, output_dir / ADAPTER_SUBDIR, include_projector=True)
+    return save_adapter(model, output_dir / ADAPTER_SUBDIR, include_projector=True, host_saved=True)
 
 
 def set_aside_incomplete(output_dir: PathLike) -> List[Tuple[Path, Path]]:

@@ -145,7 +145,8 @@ class RGBBCheckpointCallback(TrainerCallback):
         if model is None or not state.is_world_process_zero:
             return control
         folder = Path(args.output_dir) / f"checkpoint-{state.global_step}"
-        save_adapter(model, folder / ADAPTER_SUBDIR, include_projector=self.include_projector)
+        save_adapter(model, folder / ADAPTER_SUBDIR, include_projector=self.include_projector,
+                     host_saved=True)  # the Trainer saved the host's weights into the same checkpoint
         return control
 
     def on_train_begin(self, args, state, control, model=None, **kwargs):
