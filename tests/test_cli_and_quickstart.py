@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import subprocess
 import sys
 import warnings
@@ -174,6 +175,13 @@ def test_quickstart_trains_generates_reloads_and_cleans_up(capsys):
         assert f"{k} {v}" in out
     assert len(result["history"]) == 2
     assert all(set(r) == {"loss", "loss_ar", "loss_ratio", "loss_budget", "entropy"} for r in result["history"])
+    lr, lb, le = (QUICKSTART_LAMBDAS[k] for k in ("lambda_ratio", "lambda_budget", "lambda_entropy"))
+    for r in result["history"]:  # each printed step adds up: loss = L_AR + l_r ratio + l_b budget - l_e entropy
+        assert r["loss"] == pytest.approx(r["loss_ar"] + lr * r["loss_ratio"] + lb * r["loss_budget"] - le * r["entropy"],
+                                          rel=1e-5)
+        assert r["loss_ratio"] >= 0 and 0 <= r["loss_budget"] <= 2 and 0 < r["entropy"] <= math.log(3) + 1e-6
+    assert result["history"][0] != result["history"][1]  # the steps trained something
+    assert isinstance(result["generated"], str) and f"step 2: loss {result['history'][1]['loss']:.4f}" in out
     assert result["reload_max_abs_diff"] == 0.0
     assert result["adapter_files"] == ["README.md", "rgbb_adapter.safetensors", "rgbb_config.json"]
     from pathlib import Path

@@ -82,17 +82,32 @@ def test_prediction_text_is_undiscretized_and_translated_back():
     assert [w.line_number for w in layout.warnings] == [4]  # reported, not silently dropped
 
 
-def test_infer_command_end_to_end_writes_a_parsable_layout(files, capsys):
+def test_infer_command_end_to_end_writes_the_models_layout(files, capsys, monkeypatch):
     root = files["root"]
     out = root / "pred.txt"
+    seen = {}
+    real = infer.scene.generate_layout_text
+
+    def spy(model, tok, point_cloud, **kwargs):  # the real generation, its input and text recorded
+        seen["rows"], seen["text"] = point_cloud, real(model, tok, point_cloud, **kwargs)
+        return seen["text"]
+
+    monkeypatch.setattr(infer.scene, "generate_layout_text", spy)
     rc = infer.main(["-p", str(root / "scenes" / "scene.ply"), "-o", str(out), "--adapter", str(root / "adapter"),
                      "--labels", str(root / "labels" / "scene.npy"), "--label_map", "groups",
                      *_args(files)])
     err = capsys.readouterr().err
     assert rc == 0, err
-    assert out.is_file()
-    Layout.from_text(out.read_text(), warn=False)  # random text from an untrained model: parsed, not crashed
-    assert "pred.txt" in err and "furniture" in err  # the per-scene summary names the input voxels per group
+    # the file holds exactly the generated text, decoded from bins and moved back by the cloud's minimum corner
+    offset = files["points"].astype(np.float32).min(axis=0).astype(np.float64)
+    expected = infer.prediction_to_layout(seen["text"], 1280, tuple(offset), source="pred").to_text()
+    assert seen["text"] and out.read_text() == expected
+    # the model saw the labels as codes: one channel per voxel, each group's voxel count in the summary
+    codes = seen["rows"][0, :, 9:]
+    counts = [int((codes[:, k] > 0).sum()) for k in range(3)]
+    assert all(counts) and int((codes > 0).sum(dim=1).max()) == 1
+    black = int((codes.abs().sum(dim=1) == 0).sum())
+    assert (f"input voxels: furniture {counts[0]}, wall {counts[1]}, opening {counts[2]}, other {black})" in err), err
 
 
 def test_infer_translates_the_prediction_by_the_clouds_minimum_corner(files, monkeypatch, capsys):

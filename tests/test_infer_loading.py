@@ -72,7 +72,12 @@ def test_unregistered_type_gets_one_clear_error_and_a_cached_hub_id_loads_with_h
         assert STANDIN_TYPE in errors[0] and "--host_module" in errors[0], errors[0]
         assert "upgrade" not in res["stderr"].lower() and "Traceback" not in res["stderr"]
     assert got["hub_flag"]["code"] == 0 and got["hub_flag"]["standin_imported"], got["hub_flag"]
-    Layout.from_text((root / "fresh" / "c.txt").read_text(), warn=False)  # written and parsable
+    # the Hub id loaded the stand-in's weights (those of model/): the same greedy layout as the folder in-process
+    same = tmp_path / "same.txt"
+    fast = ["--greedy", "--max_new_tokens", "8", "--device", "cpu", "--inference_dtype", "float32"]
+    assert infer.main(["-p", str(root / "scenes" / "scene.ply"), "-o", str(same), "-m", str(root / "model"), *fast]) == 0
+    assert (root / "fresh" / "c.txt").read_text() == same.read_text()
+    Layout.from_text(same.read_text(), warn=False)
     missing = got["missing_hub_id"]
     assert missing["code"] == 2 and "rgbb-test/not-cached" in missing["stderr"] and "Traceback" not in missing["stderr"]
     assert not (root / "fresh" / "a.txt").exists() and not (root / "fresh" / "d.txt").exists()
