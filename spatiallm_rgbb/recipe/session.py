@@ -60,8 +60,10 @@ def rgbb_trainer_class(base: type) -> type:
 
         def create_optimizer(self):
             if self.optimizer is None:
-                from ..train.optim import create_rgbb_optimizer
-
+                try:
+                    from ..train.optim import create_rgbb_optimizer
+                except ImportError:  # an older plugin without the optimizer groups: the Trainer's one group
+                    return super().create_optimizer()
                 self.optimizer = create_rgbb_optimizer(self.model, self.args)
             return self.optimizer
 
