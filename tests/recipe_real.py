@@ -34,12 +34,13 @@ def missing_reason() -> Optional[str]:
     return None
 
 
+# decided once, before any test puts the stand-ins on sys.path
+NEED_STANDINS = importlib.util.find_spec("torch_scatter") is None or importlib.util.find_spec("timm") is None
+
+
 def env_paths() -> List[str]:
     """What goes first on sys.path / PYTHONPATH: the SpatialLM source, then the stand-ins for missing packages."""
-    paths = [str(SRC)]
-    if importlib.util.find_spec("torch_scatter") is None or importlib.util.find_spec("timm") is None:
-        paths.append(str(STANDINS))
-    return paths
+    return [str(SRC)] + ([str(STANDINS)] if NEED_STANDINS else [])
 
 
 def subprocess_env(extra: Optional[Dict[str, str]] = None) -> Dict[str, str]:

@@ -43,10 +43,10 @@ def world(tmp_path_factory):
 def _train(world, name, rgbb=None, extra_env=None, timeout=900, **overrides):
     cfg = rr.write_sft_yaml(world / f"{name}.yaml", world / "model", world / "data", world / name, rgbb=rgbb,
                             **overrides)
-    proc = subprocess.run(CLI + [str(cfg), "--compat"], env=rr.subprocess_env(extra_env), capture_output=True,
-                          text=True, timeout=timeout, cwd=str(world))
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return world / name, proc.stderr
+    proc = subprocess.run(CLI + [str(cfg), "--compat"], env=rr.subprocess_env(extra_env), stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, timeout=timeout, cwd=str(world))
+    assert proc.returncode == 0, proc.stdout[-4000:]
+    return world / name, proc.stdout
 
 
 def _check_checkpoints(out: Path, steps):
@@ -194,13 +194,14 @@ def test_resume_after_sigkill_skips_a_half_written_checkpoint(world):
         half.mkdir(exist_ok=True)
         weights = (out / "checkpoint-2" / "model.safetensors").read_bytes()
         (half / "model.safetensors").write_bytes(weights[: len(weights) // 3])
-    proc = subprocess.run(CLI + [str(cfg), "--compat"], env=rr.subprocess_env(), capture_output=True, text=True,
-                          timeout=900, cwd=str(world))
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    assert "checkpoint-4 was not completely written" in proc.stderr
-    assert f"Resuming training from {out / 'checkpoint-2'}" in proc.stderr
+    proc = subprocess.run(CLI + [str(cfg), "--compat"], env=rr.subprocess_env(), stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, timeout=900, cwd=str(world))
+    log = proc.stdout
+    assert proc.returncode == 0, log[-4000:]
+    assert "checkpoint-4 was not completely written" in log
+    assert f"Resuming training from {out / 'checkpoint-2'}" in log
     assert (out / "checkpoint-4.incomplete").is_dir()
     _check_checkpoints(out, (4, 6))
     state = json.loads((out / "trainer_state.json").read_text())
     assert state["global_step"] == 6
-    assert "rgbb." not in "".join(l for l in proc.stderr.splitlines() if "not used" in l or "missing" in l.lower())
+    assert "rgbb." not in "".join(line for line in log.splitlines() if "not used" in line or "missing" in line.lower())

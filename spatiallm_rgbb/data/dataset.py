@@ -105,7 +105,7 @@ def _array(value: Any, where: str, name: str, shape: tuple) -> np.ndarray:
 
 def records_from_folder(root: Union[str, Path], split: Optional[str] = None) -> List[SceneRecord]:
     """Records of a folder laid out as ``pcd/<id>.ply``, ``layout/<id>.txt``, optional ``labels/<id>.npy``
-    and ``split.csv`` (``scene_id,split``) - the synthetic benchmark's format.
+    and ``split.csv`` (``scene_id,split``, or SpatialLM's ``id,split``) - the synthetic benchmark's format.
 
     Args:
         root: the dataset folder.
@@ -147,18 +147,22 @@ def records_from_folder(root: Union[str, Path], split: Optional[str] = None) -> 
 
 
 def _split_ids(split_file: Path, split: str) -> List[str]:
-    """Scene ids of ``split`` in ``split.csv`` (columns ``scene_id``, ``split``); errors name the file and row."""
+    """Scene ids of ``split`` in ``split.csv`` (columns ``scene_id`` or SpatialLM's ``id``, and ``split``); errors
+    name the file and row."""
     if not split_file.is_file():
-        raise FileNotFoundError(f"{split_file} not found: split={split!r} needs a split.csv (scene_id,split)")
+        raise FileNotFoundError(f"{split_file} not found: split={split!r} needs a split.csv (scene_id,split or "
+                                "id,split)")
     try:
         with open(split_file, newline="", encoding="utf-8") as fh:
             reader = csv.DictReader(fh)
             columns = reader.fieldnames or []
-            if "scene_id" not in columns or "split" not in columns:
-                raise ValueError(f"{split_file} needs columns 'scene_id' and 'split'; header is {columns}")
+            id_column = "scene_id" if "scene_id" in columns else "id"
+            if id_column not in columns or "split" not in columns:
+                raise ValueError(f"{split_file} needs columns 'scene_id' (or SpatialLM's 'id') and 'split'; header is "
+                                 f"{columns}")
             ids = []
             for number, row in enumerate(reader, start=2):
-                sid = row["scene_id"]
+                sid = row[id_column]
                 if row["split"] != split:
                     continue
                 if not isinstance(sid, str) or not sid or sid in (".", "..") or "/" in sid or "\\" in sid \
@@ -197,6 +201,13 @@ class LayoutDataset(torch.utils.data.Dataset):
         cache: keep preprocessed samples in memory after the first access.
         box_margin: with ``code_source="oracle"``: metres added to each box's half-extents (see
             :mod:`spatiallm_rgbb.data.oracle`, which validates it; default ``DEFAULT_BOX_MARGIN``, 3 cm).
+        augment: SpatialLM's training augmentation (:mod:`spatiallm_rgbb.data.augment`: z-rotation, scale
+            U(0.75, 1.25), boxes with <= 100 points dropped, train-mode grid sampling), drawn fresh at every access
+            (so every epoch differs); the code is computed before it and follows its points. Off by default
+            (evaluation: SpatialLM's inference preprocessing). Samples are then not cached, only the loaded scenes.
+        random_rotation: with ``augment``: any z angle (SpatialLM's ``random_rotation``), else 90-degree steps.
+        seed: with ``augment``: the augmentation's seed (mixed with the index, the access count and the
+            DataLoader worker's torch seed).
     """
 
     def __init__(
@@ -212,6 +223,9 @@ class LayoutDataset(torch.utils.data.Dataset):
         max_length: Optional[int] = None,
         cache: bool = True,
         box_margin: float = DEFAULT_BOX_MARGIN,
+        augment: bool = False,
+        random_rotation: bool = False,
+        seed: int = 0,
     ) -> None:
         from ..models.tokenizer import build_prompt
 
@@ -236,7 +250,15 @@ class LayoutDataset(torch.utils.data.Dataset):
         self.intensity = float(intensity)
         self.max_length = max_length
         self.box_margin = box_margin
-        self._cache: Optional[Dict[int, Dict[str, torch.Tensor]]] = {} if cache else None
+        for name, flag in (("augment", augment), ("random_rotation", random_rotation)):
+            if not isinstance(flag, bool):
+                raise TypeError(f"{name} must be True or False, got {flag!r}")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+        self.augment, self.random_rotation, self.seed = augment, random_rotation, seed
+        self._draws: Dict[int, int] = {}
+        self._scenes: Optional[Dict[int, tuple]] = {} if cache and augment else None
+        self._cache: Optional[Dict[int, Dict[str, torch.Tensor]]] = {} if cache and not augment else None
         self.prompt_ids = tokenizer(build_prompt(tokenizer, detect_type, code_template=code_template), add_special_tokens=False)["input_ids"]
         self.end_ids = tokenizer(tokenizer.eos_token, add_special_tokens=False)["input_ids"]
 
@@ -263,22 +285,47 @@ class LayoutDataset(torch.utils.data.Dataset):
             )
         return groups
 
-    def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
-        if self._cache is not None and index in self._cache:
-            return self._cache[index]
+    def _scene(self, index: int) -> tuple:
+        """``(loaded record, (N,) groups)`` of ``index``, before any augmentation (kept when augmenting+caching)."""
+        if self._scenes is not None and index in self._scenes:
+            return self._scenes[index]
         record = self.records[index].load()
         groups = self.groups_for(record)
         if groups is not None and self.control is not None:
             groups = self.control(groups, index)
+        if groups is None:
+            groups = np.zeros(len(record.points), dtype=np.int64)
+        if self._scenes is not None:
+            self._scenes[index] = (record, groups)
+        return record, groups
+
+    def _rng(self, index: int) -> np.random.Generator:
+        """A fresh generator per access: (seed, index, access count, the DataLoader worker's torch seed)."""
+        draw = self._draws.get(index, 0)
+        self._draws[index] = draw + 1
+        return np.random.default_rng([self.seed, index, draw, torch.initial_seed() % (2 ** 32)])
+
+    def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
+        if self._cache is not None and index in self._cache:
+            return self._cache[index]
+        record, groups = self._scene(index)
+        points, layout, rng = record.points, record.layout, None
+        if self.augment:
+            from .augment import augment_scene
+
+            rng = self._rng(index)
+            points, layout, _ = augment_scene(points, layout, rng, self.random_rotation)
         pre = preprocess_point_cloud(
-            record.points,
+            points,
             record.colors,
-            groups=groups if groups is not None else np.zeros(len(record.points), dtype=np.int64),
+            groups=groups,
             num_bins=self.num_bins,
+            rule="kept" if self.augment else "majority",
             intensity=self.intensity,
             where=f"scene {record.scene_id}",
+            sample_rng=rng,
         )
-        answer = training_layout_text(record.layout, pre.offset, self.num_bins)
+        answer = training_layout_text(layout, pre.offset, self.num_bins)
         answer_ids = self.tokenizer(answer, add_special_tokens=False)["input_ids"] + self.end_ids
         input_ids = self.prompt_ids + answer_ids
         if self.max_length is not None and len(input_ids) > self.max_length:

@@ -123,6 +123,7 @@ def preprocess_point_cloud(
     drop_nonfinite: bool = False,
     dtype=np.float32,
     where: str = "point cloud",
+    sample_rng: Optional[np.random.Generator] = None,
 ) -> Preprocessed:
     """Points (+ colours + groups or codes) -> host ``point_clouds`` rows with the code columns.
 
@@ -139,6 +140,9 @@ def preprocess_point_cloud(
         drop_nonfinite: drop (and count) rows with NaN / inf coordinates instead of raising.
         dtype: dtype of the rows (float32 by default).
         where: a name (e.g. the file) for error messages.
+        sample_rng: None: test-mode grid sampling (the middle point of each voxel, SpatialLM's inference).
+            A generator: train-mode grid sampling (SpatialLM's ``GridSample(mode="train")``: one random point per
+            voxel, fresh per call); use ``rule="kept"`` so each voxel's code is the code of the point it keeps.
 
     Raises:
         ValueError: empty cloud, wrong shapes, mismatched lengths, non-finite coordinates,
@@ -225,7 +229,8 @@ def preprocess_point_cloud(
     _, inv_sorted, count = np.unique(key[idx_sort], return_inverse=True, return_counts=True)
     inv_sorted = inv_sorted.reshape(-1)
     start = np.cumsum(np.insert(count, 0, 0)[:-1])
-    kept_local = idx_sort[start + (count.max() // 2) % count]
+    pick = (count.max() // 2) if sample_rng is None else sample_rng.integers(0, count.max(), count.size)
+    kept_local = idx_sort[start + pick % count]
     inverse_local = np.empty(len(idx_sort), dtype=np.int64)
     inverse_local[idx_sort] = inv_sorted
     m = len(count)

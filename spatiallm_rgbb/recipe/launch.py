@@ -73,6 +73,7 @@ def import_tuner(src: Optional[str] = None) -> types.SimpleNamespace:
         trainer = importlib.import_module("spatiallm.tuner.trainer")
         mm_plugin = importlib.import_module("spatiallm.tuner.data.mm_plugin")
         utils = importlib.import_module("spatiallm.tuner.framework.utils")
+        _import_an_encoder()
     except ImportError as exc:
         missing = getattr(exc, "name", None) or str(exc)
         if missing.split(".")[0] == "spatiallm":
@@ -82,6 +83,18 @@ def import_tuner(src: Optional[str] = None) -> types.SimpleNamespace:
         ) from None
     root = str(Path(trainer.__file__).resolve().parents[2])
     return types.SimpleNamespace(trainer=trainer, mm_plugin=mm_plugin, utils=utils, root=root)
+
+
+def _import_an_encoder() -> None:
+    """SpatialLM's point encoders import their sparse-conv packages only when a model is built: fail here instead,
+    when neither Sonata (spconv, torch_scatter, timm) nor SceneScript (torchsparse) imports."""
+    try:
+        importlib.import_module("spatiallm.model.sonata_encoder")
+    except ImportError as first:
+        try:
+            importlib.import_module("spatiallm.model.scenescript_encoder")
+        except ImportError:
+            raise first from None
 
 
 def device_count() -> int:
