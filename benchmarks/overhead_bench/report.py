@@ -47,21 +47,43 @@ def machine_info(threads: int, device: str) -> Dict[str, Any]:
     return info
 
 
+_VARIANT_STYLE = {"auto": ("-", "o"), "separate": ("--", "s"), "nograd": ("-.", "P"), "codefrozen": ("-.", "X")}
+_OP_MARKER = {"prefill": "o", "train_frozen": "s", "train_full": "D"}
+_APPROX_MARKERS = "^v<>*h"
+
+
+def _approx_budget(v: str) -> int:
+    try:
+        return int(v[len(APPROX_PREFIX):])
+    except ValueError:
+        return 0
+
+
 def plot(results: Sequence[Dict[str, Any]], path: Path, basis: str = "cpu") -> None:
-    """PNG: median paired ratio (IQR bars) against point count, one panel per measured quantity."""
+    """PNG: median paired ratio (IQR bars) against point count, one panel per measured quantity.
+
+    Colour = host / encoder, line style and marker = variant (peak memory: marker = operation); one legend for the
+    whole figure, outside the panels, so no legend covers data. The grey line at 1 is the unwrapped host.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     t, e = ("cpu_s", "encoder_cpu_s") if basis == "cpu" else ("wall_s", "encoder_wall_s")
     panels = [(f"encoder side ({basis} time; prefill)", ("prefill",), e), (f"prefill forward ({basis} time)", ("prefill",), t),
               (f"train step, frozen encoder ({basis} time)", ("train_frozen",), t),
               (f"train step, trained encoder ({basis} time)", ("train_full",), t),
-              ("peak memory (weights + peak activations)", OPS, "peak_bytes"), ("approximate prototypes", ("prefill",), None)]
-    fig, axes = plt.subplots(2, 3, figsize=(16, 9))
+              ("peak memory, prefill o / train frozen s / train full D", OPS, "peak_bytes"),
+              ("approximate prototypes (1.0 = exact)", ("prefill",), None)]
+    fig, axes = plt.subplots(2, 3, figsize=(17, 9))
     colors: Dict[str, str] = {}
-    op_marker = {"prefill": "o", "train_frozen": "s", "train_full": "D"}
+    styles: Dict[str, tuple] = {}  # variant -> (ls, marker), for the legend
+    has_floor = False
+    approx = sorted({v for case in results for r in case["rows"] for v in r["variants"] if v.startswith(APPROX_PREFIX)},
+                    key=_approx_budget)
+    style_of = dict(_VARIANT_STYLE, **{v: (":", _APPROX_MARKERS[i % len(_APPROX_MARKERS)]) for i, v in enumerate(approx)})
     for ax, (title, ops, fld) in zip(axes.flat, panels):
         for case in results:
             name = f"{case['host']}/{case['encoder']}"
@@ -75,7 +97,7 @@ def plot(results: Sequence[Dict[str, Any]], path: Path, basis: str = "cpu") -> N
                     variants = ["auto"]
                 elif fld == t and op == "prefill":
                     variants = [v for v in variants if not v.startswith(APPROX_PREFIX)]
-                for i, v in enumerate(variants):
+                for v in variants:
                     xs, ys, lo, hi = [], [], [], []
                     for r in rows:
                         if fld is None:
@@ -91,18 +113,20 @@ def plot(results: Sequence[Dict[str, Any]], path: Path, basis: str = "cpu") -> N
                         lo.append(s["median"] - s["q1"]), hi.append(s["q3"] - s["median"])
                     if not xs:
                         continue
-                    ls = {"auto": "-", "separate": "--", "nograd": "-.", "codefrozen": "-."}.get(v, ":")
-                    marker = op_marker[op] if fld == "peak_bytes" else {"auto": "o", "separate": "s", "nograd": "P", "codefrozen": "X"}.get(v, "^v<>"[i % 4])
-                    label = f"{name} {op if fld == 'peak_bytes' else v}"
-                    ax.errorbar(xs, ys, yerr=[lo, hi], ls=ls, marker=marker, color=color, capsize=3, ms=4, label=label)
+                    ls, marker = style_of.get(v, (":", "x"))
+                    if fld == "peak_bytes":
+                        marker = _OP_MARKER[op]
+                    else:
+                        styles.setdefault(v, (ls, marker))
+                    ax.errorbar(xs, ys, yerr=[lo, hi], ls=ls, marker=marker, color=color, capsize=3, ms=4)
                 if fld == e:
-                    ax.plot([r["n_points"] for r in rows], [r["floor"] for r in rows], color=color, lw=2, alpha=0.3,
-                            label=f"{name} floor 1+f")
+                    has_floor = True
+                    ax.plot([r["n_points"] for r in rows], [r["floor"] for r in rows], color=color, lw=4, alpha=0.25)
         if fld is None:
-            ax.axhline(0.99, color="red", lw=0.8, ls="--", label="cosine 0.99")
+            ax.axhline(0.99, color="red", lw=0.8, ls="--")
             ax.set_ylabel("min prototype cosine to exact")
         else:
-            ax.axhline(1.0, color="grey", lw=0.6)
+            ax.axhline(1.0, color="grey", lw=1.0)
             ax.set_ylabel("wrapped / unwrapped (median, IQR)")
         ax.set_title(title, fontsize=10)
         ax.set_xscale("log")
@@ -111,9 +135,16 @@ def plot(results: Sequence[Dict[str, Any]], path: Path, basis: str = "cpu") -> N
         ax.minorticks_off()
         ax.set_xlabel("points")
         ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=6)
-    fig.tight_layout()
+    handles = [Line2D([], [], color=c, lw=3, label=n) for n, c in colors.items()]
+    handles += [Line2D([], [], color="black", ls=ls, marker=m, ms=5, label=v)
+                for v, (ls, m) in sorted(styles.items(), key=lambda kv: (kv[0] in approx, _approx_budget(kv[0])))]
+    if has_floor:
+        handles.append(Line2D([], [], color="grey", lw=4, alpha=0.25, label="floor 1 + f (encoder side)"))
+    handles += [Line2D([], [], color="grey", lw=1.0, label="1 = unwrapped host"),
+                Line2D([], [], color="red", lw=0.8, ls="--", label="cosine 0.99 (approx. target)")]
+    fig.legend(handles=handles, loc="center left", bbox_to_anchor=(0.855, 0.5), fontsize=9, frameon=False,
+               title="colour: host/encoder\nstyle: variant", title_fontsize=9)
+    fig.tight_layout(rect=(0, 0, 0.85, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -137,6 +137,9 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     return BenchConfig.real(out_dir=args.out or "rgbb_bench", **changes)
 
 
+PROG = "spatiallm-rgbb bench"
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark (or rebuild its report); 0 when every task finished, 1 otherwise."""
     from .run import rebuild_report, run_bench  # deferred: torch / transformers only when the command runs
@@ -144,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
     except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     argv = getattr(args, "_argv", None)
     if argv is not None:
@@ -155,14 +158,14 @@ def run(args: argparse.Namespace) -> int:
         try:
             paths = rebuild_report(cfg, command=command.strip())
         except (FileNotFoundError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2
         print(f"report: {paths['markdown']}")
         return 0
     try:
         bench = run_bench(cfg, command=command.strip())
     except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     failed = [t for t in bench["tasks"] if t.get("status") != "ok"]
     print(f"report: {bench['report']['markdown']}")

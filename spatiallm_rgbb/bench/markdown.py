@@ -136,9 +136,7 @@ def gate_section(bench: Mapping[str, Any]) -> List[str]:
              f"{_f(gate.get('constant_wall_f1_corrected'))} | {mark('wall_f1_corrected')} |", "",
              f"Official wall F1@.25 of the same answers {_f(gate.get('wall_f1'))} (constant floor "
              f"{_f(gate.get('constant_wall_f1'))}); mean absolute room-extent error {_f(gate.get('extent_mae_m'))} m.", "",
-             f"**Gate {'passed' if gate.get('passed') else 'FAILED'}.**"
-             + ("" if gate.get("passed") else " The host answers (mostly) from the language prior; no variant "
-                "comparison below can be attributed to its input.")]
+             _gate_verdict(gate, bench["config"].get("preset") == "quick")]
     skipped = bench.get("skipped_variants") or []
     if skipped:
         lines += ["", f"The LLM ablation was skipped (`require_gate`): {', '.join(f'`{v}`' for v in skipped)}."]
@@ -400,6 +398,16 @@ def summary_sentences(checks: List[Dict[str, Any]]) -> List[str]:
         out.append(f"- `{a}` vs `{b}` ({cs[0]['what']}): beyond seed spread: {'; '.join(parts)}; the other "
                    f"{len(cs) - len(beyond)} headline metric(s) within spread.")
     return out
+
+
+def _gate_verdict(gate: Mapping[str, Any], smoke: bool) -> str:
+    if smoke:
+        return ("**Smoke run: the gate is not judged** (a few steps on a few scenes read nothing from the points by "
+                "design; the real run judges it).")
+    if gate.get("passed"):
+        return "**Gate passed.**"
+    return ("**Gate FAILED.** The host answers (mostly) from the language prior; no variant comparison below can "
+            "be attributed to its input.")
 
 
 def _f(v: Optional[float], digits: int = 3) -> str:

@@ -27,10 +27,17 @@ def plot_metric_bars(rows: Mapping[str, Mapping], metric: str, path: Path) -> Op
     fig, ax = plt.subplots(figsize=(max(6.0, 0.55 * len(keys) + 2), 4.2))
     means = [rows[k]["metrics"][metric]["mean"] for k in keys]
     errs = [rows[k]["metrics"][metric]["std"] or 0.0 for k in keys]
-    colors = ["#bbbbbb" if rows[k]["variant"].startswith("floor_") else
-              "#888888" if rows[k]["variant"] in ("raw", "utonia_raw") else
-              ("#d62728" if "@" in k else "#1f77b4") for k in keys]
-    ax.bar(range(len(keys)), means, yerr=errs, color=colors, capsize=3)
+    kinds = {"floor": ("#bbbbbb", "prior floors (no input read)"), "raw": ("#888888", "raw-input baseline"),
+             "control": ("#d62728", "controls"), "variant": ("#1f77b4", "RGBB variants")}
+    kind_of = ["floor" if rows[k]["variant"].startswith("floor_") else
+               "raw" if rows[k]["variant"] in ("raw", "utonia_raw") else
+               ("control" if "@" in k else "variant") for k in keys]
+    ax.bar(range(len(keys)), means, yerr=errs, color=[kinds[c][0] for c in kind_of], capsize=3)
+    from matplotlib.patches import Patch
+
+    shown = [c for c in kinds if c in kind_of]
+    ax.legend(handles=[Patch(color=kinds[c][0], label=kinds[c][1]) for c in shown], fontsize=8,
+              loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.set_xticks(range(len(keys)))
     ax.set_xticklabels(keys, rotation=45, ha="right", fontsize=8)
     ax.set_ylabel(LABELS.get(metric, metric))
@@ -41,7 +48,7 @@ def plot_metric_bars(rows: Mapping[str, Mapping], metric: str, path: Path) -> Op
         ax.set_ylim(max(0.0, low - pad), top + pad)
     else:
         ax.set_ylim(0, max(1e-3, min(1.05, top * 1.15 + 0.02)))
-    ax.set_title(f"{LABELS.get(metric, metric)} (mean ± seed std; light grey floors, grey raw, red controls)", fontsize=9)
+    ax.set_title(f"{LABELS.get(metric, metric)} (mean ± seed std)", fontsize=9)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -74,7 +81,7 @@ def plot_control_curve(rows: Mapping[str, Mapping], path: Path,
             tops += [y + e for y, e in zip(ys, es) if not math.isnan(y)]
             if "raw" in rows and rows["raw"]["metrics"][m]["mean"] is not None:
                 ref = rows["raw"]["metrics"][m]["mean"]
-                ax.axhline(ref, ls="--", lw=1, color=line[0].get_color(), alpha=0.6)
+                ax.axhline(ref, ls="--", lw=1, color=line[0].get_color(), alpha=0.6, label=f"{LABELS[m]}, raw-input model")
                 tops.append(ref)
         if names is metrics:
             ax.set_ylim(0, min(1.05, max(tops) * 1.15))
@@ -82,9 +89,9 @@ def plot_control_curve(rows: Mapping[str, Mapping], path: Path,
         ax.set_ylabel(ylabel)
         ax.set_xticks(xs)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)
     fig.suptitle("Control strength, no retraining (dashed: raw-input model)", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return str(path)
@@ -111,7 +118,7 @@ def plot_probe(probe: Mapping, path: Path, targets: Sequence[str] = ("door", "wi
         ax.set_ylabel(f"token probe {key.upper()} (mean ± seed std)")
         ax.set_ylim(0.5 if key == "auc" else 0.0, 1.0)
         ax.grid(axis="y", alpha=0.3)
-    axes[0].legend(fontsize=7, ncol=2)
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     fig.suptitle("Mechanism probe: which tokens hold door / window / furniture points", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -138,10 +145,12 @@ def plot_calibration(calibration: Mapping, path: Path) -> Optional[str]:
                 line, = ax.plot(*zip(*pts), marker="o", ms=3, label=name)
                 base = [(e["step"], e[baselines[key]]) for e in arm["curve"] if e.get(baselines.get(key, "")) is not None]
                 if base:
-                    ax.plot(*zip(*base), ls="--", color=line.get_color(), alpha=0.6)
+                    what = "training prior" if key == "wall_id_acc" else "mean baseline"
+                    ax.plot(*zip(*base), ls="--", color=line.get_color(), alpha=0.6, label=f"{name}: {what}")
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("step")
-    axes[0].legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.3), frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

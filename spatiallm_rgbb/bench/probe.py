@@ -45,6 +45,7 @@ from .config import BenchConfig
 from .hosts import build_host
 from .io import write_json
 from .prepare import HOST_COLUMNS, data_dir_of, load_tokenizer, random_code_control, split_records
+from .train import fmt as _round
 
 PROBE_VARIANTS = ("raw", "rgbb", "random_code", "rgbb_shift")
 PROBE_TARGETS = ("door", "window", "furniture")
@@ -416,7 +417,8 @@ def run_probe(cfg: BenchConfig, log: Log = print) -> Dict[str, Any]:
 
         key = variant if mode == "joint" else f"frozen_{variant}"
         runs[(key, seed)] = r = _cached_run(out, cfg, f"{key}_seed{seed}", compute)
-        log(f"[probe {key} seed {seed}] door AUC {r['scores']['door']['auc']} AP {r['scores']['door']['ap']}")
+        door = r["scores"]["door"]
+        log(f"[probe {key} seed {seed}] door AUC {_round(door['auc'])} AP {_round(door['ap'])}")
     first = next(iter(runs.values()))
     result = {"probe_fingerprint": cfg.probe_fingerprint(), "targets": summarize_probe(runs), "config": {k: getattr(cfg, k) for k in (
         "probe_steps", "probe_seeds", "probe_learning_rate", "probe_train_scenes", "probe_test_scenes")},

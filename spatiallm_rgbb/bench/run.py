@@ -25,6 +25,7 @@ from .io import write_json, write_text
 from .prepare import data_dir_of, prepare_data, prepare_tokenizer, split_records, write_split_metadata
 from .probe import load_probe, run_probe
 from .report import write_report
+from .train import fmt
 from .tasks import RESULT_FILE, Task, load_finished, plan_tasks, pretrain_worker, run_workers, task_dir, task_worker
 
 Log = Callable[[str], None]
@@ -136,9 +137,11 @@ def _run_bench(cfg: BenchConfig, log: Log, report: bool, command: Optional[str],
     # the gate checks the host the variants start from: nothing to check without pretraining or variants
     gate = run_gate(cfg, pretrained, floors) if cfg.pretrain_steps > 0 or tasks else None
     if gate is not None:
-        log(f"[gate] {'PASSED' if gate['passed'] else 'FAILED'}: wall gap {gate['wall_gap']}, extent corr "
-            f"{gate['extent_corr']}, corrected wall F1 {gate['wall_f1_corrected']} vs constant "
-            f"{gate['constant_wall_f1_corrected']}")
+        verdict = ("smoke run, not judged" if cfg.preset == "quick"
+                   else "PASSED" if gate["passed"] else "FAILED")
+        gap = "-" if gate["wall_gap"] is None else f"{gate['wall_gap']:.4f}"
+        log(f"[gate] {verdict}: wall gap {gap}, extent corr {fmt(gate['extent_corr'])}, corrected wall F1 "
+            f"{fmt(gate['wall_f1_corrected'])} vs constant {fmt(gate['constant_wall_f1_corrected'])}")
     calibration = None
     if cfg.calibrate:
         calibration = load_calibration(cfg) or run_calibration(cfg, log)

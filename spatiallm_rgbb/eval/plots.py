@@ -46,24 +46,34 @@ def f1_curves(result: dict, classes: Optional[Sequence[str]] = None) -> dict[str
     return out
 
 
+_MARKERS = "osD^v<>PXh*"
+
+
 def plot_f1_vs_iou(result: dict, path: str, classes: Optional[Sequence[str]] = None, title: str = "F1 vs IoU threshold") -> str:
-    """One line per class of F1 against the IoU threshold; writes ``path`` (PNG) and returns it."""
+    """One line per class of F1 against the IoU threshold; writes ``path`` (PNG) and returns it.
+
+    Every class has its own colour (tab20) and marker; layout classes (walls, doors, windows) are solid, boxes dashed;
+    the legend sits outside the axes.
+    """
     curves = f1_curves(result, classes)
     if not curves:
         raise ValueError("no class has an F1 value to plot")
     if len(result["settings"]["thresholds"]) < 2:
         raise ValueError("F1-vs-IoU needs an evaluation with at least two thresholds")
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for name, (ts, fs) in curves.items():
-        style = "-" if name in result["layout_classes"] else "--"
-        ax.plot(ts, fs, style, marker="o", markersize=3, label=name)
+    cmap = plt.get_cmap("tab20")
+    fig, ax = plt.subplots(figsize=(9.5, 5))
+    for i, (name, (ts, fs)) in enumerate(curves.items()):
+        kind = "layout" if name in result["layout_classes"] else "box"
+        ax.plot(ts, fs, "-" if kind == "layout" else "--", color=cmap(i % 20), marker=_MARKERS[i % len(_MARKERS)],
+                markersize=4, linewidth=1.4, label=f"{name} ({kind})" if kind == "layout" else name)
     ax.set_xlabel("IoU threshold")
     ax.set_ylabel("F1 (mean over scenes)")
     ax.set_ylim(0, 1.02)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2 if len(curves) > 8 else 1, loc="best")
+    ax.legend(fontsize=7, ncol=2 if len(curves) > 12 else 1, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+              title="solid: walls / doors / windows\ndashed: boxes", title_fontsize=7, frameon=False)
     fig.tight_layout()
     _save(fig, path)
     return path
