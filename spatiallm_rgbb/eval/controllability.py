@@ -101,19 +101,55 @@ def evaluate_controllability(
     minimum_scale = _finite(minimum_scale, "minimum_scale")
     if minimum_scale < 0:
         raise ValueError(f"minimum_scale must be >= 0, got {minimum_scale!r}")
+    folders = _prediction_folders(pred_dirs, target_dir, gt_dir, intensities)
+    class_map = read_label_mapping(label_mapping, label_from, label_to) if label_mapping else None
+    scene_ids = _scene_ids(scene_ids, target_dir, gt_dir, folders)
+
+    unmapped: Counter = Counter()
+    targets, gts = _read_targets(scene_ids, target_dir, gt_dir, class_map, unmapped, minimum_scale)
+    parse_warnings: list[dict] = []
+    score = dict(iou_threshold=iou_threshold, same_class=same_class, corrected_box_z=corrected_box_z)
+    per_intensity = {
+        intensity_key(s): _score_intensity(s, folders[s], scene_ids, targets, gts if gt_dir is not None else None,
+                                           class_map, unmapped, minimum_scale, parse_warnings, **score)
+        for s in intensities
+    }
+    _add_deltas(per_intensity, per_intensity.get(intensity_key(reference)))
+    return {
+        "intensities": [intensity_key(s) for s in intensities],
+        "reference": intensity_key(reference),
+        "per_intensity": per_intensity,
+        "scene_ids": scene_ids,
+        "unmapped_classes": dict(sorted(unmapped.items())),
+        "parse_warnings": parse_warnings,
+        "settings": {
+            "iou_threshold": iou_threshold,
+            "same_class": same_class,
+            "full_gt": gt_dir is not None,
+            "corrected_box_z": corrected_box_z,
+            "minimum_scale": minimum_scale,
+        },
+    }
+
+
+def _prediction_folders(pred_dirs: Union[str, Mapping[float, str]], target_dir: str, gt_dir: Optional[str],
+                        intensities: Sequence[float]) -> dict:
+    """``{intensity: prediction folder}``, every folder argument checked."""
     check_folder(target_dir, "target_dir")
     if gt_dir is not None:
         check_folder(gt_dir, "gt_dir")
     if isinstance(pred_dirs, (str, os.PathLike)):
-        pred_dirs = check_folder(os.fspath(pred_dirs), "pred_root")
-        folders = {s: _intensity_dir(pred_dirs, s) for s in intensities}
-    else:
-        given = {_finite(k, "pred_dirs key"): v for k, v in pred_dirs.items()}
-        lacking = [s for s in intensities if s not in given]
-        if lacking:
-            raise ValueError(f"pred_dirs has no folder for intensities {lacking}; it has {sorted(given)}")
-        folders = {s: check_folder(given[s], f"prediction folder of intensity {s:g}") for s in intensities}
-    class_map = read_label_mapping(label_mapping, label_from, label_to) if label_mapping else None
+        pred_root = check_folder(os.fspath(pred_dirs), "pred_root")
+        return {s: _intensity_dir(pred_root, s) for s in intensities}
+    given = {_finite(k, "pred_dirs key"): v for k, v in pred_dirs.items()}
+    lacking = [s for s in intensities if s not in given]
+    if lacking:
+        raise ValueError(f"pred_dirs has no folder for intensities {lacking}; it has {sorted(given)}")
+    return {s: check_folder(given[s], f"prediction folder of intensity {s:g}") for s in intensities}
+
+
+def _scene_ids(scene_ids: Optional[Sequence[str]], target_dir: str, gt_dir: Optional[str], folders: dict) -> list:
+    """The scenes (default: the target files' names), every id checked against every folder before the work."""
     if scene_ids is None:
         scene_ids = sorted(os.path.splitext(os.path.basename(p))[0] for p in glob.glob(os.path.join(glob.escape(target_dir), "*.txt")))
         if not scene_ids:
@@ -121,17 +157,20 @@ def evaluate_controllability(
     scene_ids = list(scene_ids)
     if not scene_ids:
         raise ValueError("scene_ids lists no scenes")
-    for sid in scene_ids:  # every id checked against every folder before the work
+    for sid in scene_ids:
         scene_file(target_dir, sid, "target_dir")
         if gt_dir is not None:
             scene_file(gt_dir, sid, "gt_dir")
-        for s in intensities:
-            scene_file(folders[s], sid, f"prediction folder of intensity {s:g}")
+        for s, folder in folders.items():
+            scene_file(folder, sid, f"prediction folder of intensity {s:g}")
+    return scene_ids
 
-    unmapped: Counter = Counter()
+
+def _read_targets(scene_ids: Sequence[str], target_dir: str, gt_dir: Optional[str], class_map, unmapped: Counter,
+                  minimum_scale: float) -> tuple:
+    """``({scene: target Bbox}, {scene: full-GT boxes})`` (the second empty without ``gt_dir``)."""
     targets: dict[str, Bbox] = {}
     gts: dict[str, list[Bbox]] = {}
-    parse_warnings: list[dict] = []
     for sid in scene_ids:
         path = scene_file(target_dir, sid, "target_dir")
         lay = load_layout(path)
@@ -150,50 +189,60 @@ def evaluate_controllability(
             if glay is None:
                 raise FileNotFoundError(f"ground-truth file {gpath!r} does not exist")
             gts[sid] = with_minimum_scale(map_box_classes(glay.bboxes, class_map, unmapped), minimum_scale)
+    return targets, gts
 
-    per_intensity: dict[str, dict] = {}
-    for s in intensities:
-        hits = successes = fp_total = tp_total = pred_total = 0
-        missing: list[str] = []
-        for sid in scene_ids:
-            path = scene_file(folders[s], sid, f"prediction folder of intensity {s:g}")
-            lay = load_layout(path)
-            if lay is None:
-                missing.append(sid)
-                preds: list[Bbox] = []
-            else:
-                parse_warnings += [
-                    {"file": path, "line_number": w.line_number, "line": w.line, "reason": w.reason} for w in lay.warnings
-                ]
-                preds = with_minimum_scale(map_box_classes(lay.bboxes, class_map, unmapped), minimum_scale)
-            target = targets[sid]
-            cands = [p for p in preds if p.class_name == target.class_name] if same_class else preds
-            hit = bool(cands) and bool(np.any(box_iou_matrix(cands, [target], corrected_box_z)[:, 0] >= iou_threshold))
-            hits += hit
-            successes += hit and len(preds) == 1
-            pred_total += len(preds)
-            if gt_dir is None:
-                tp = int(hit)
-            else:
-                tp = 0
-                for name in {b.class_name for b in preds}:
-                    p = [b for b in preds if b.class_name == name]
-                    g = [b for b in gts[sid] if b.class_name == name]
-                    tp += match(box_iou_matrix(p, g, corrected_box_z), iou_threshold).tuple.tp
-            tp_total += tp
-            fp_total += len(preds) - tp
-        n = len(scene_ids)
-        per_intensity[intensity_key(s)] = {
-            "intensity": s,
-            "num_scenes": n,
-            "hit_rate": hits / n,
-            "success_rate": successes / n,
-            "fp_per_scene": fp_total / n,
-            "precision": tp_total / pred_total if pred_total else None,
-            "num_pred": pred_total,
-            "missing_predictions": missing,
-        }
-    ref = per_intensity.get(intensity_key(reference))
+
+def _score_intensity(s: float, folder: str, scene_ids: Sequence[str], targets: dict, gts: Optional[dict], class_map,
+                     unmapped: Counter, minimum_scale: float, parse_warnings: list, iou_threshold: float,
+                     same_class: bool, corrected_box_z: bool) -> dict:
+    """One intensity's entry (see :func:`evaluate_controllability`); appends to ``parse_warnings``."""
+    hits = successes = fp_total = tp_total = pred_total = 0
+    missing: list[str] = []
+    for sid in scene_ids:
+        path = scene_file(folder, sid, f"prediction folder of intensity {s:g}")
+        lay = load_layout(path)
+        if lay is None:
+            missing.append(sid)
+            preds: list[Bbox] = []
+        else:
+            parse_warnings += [
+                {"file": path, "line_number": w.line_number, "line": w.line, "reason": w.reason} for w in lay.warnings
+            ]
+            preds = with_minimum_scale(map_box_classes(lay.bboxes, class_map, unmapped), minimum_scale)
+        target = targets[sid]
+        cands = [p for p in preds if p.class_name == target.class_name] if same_class else preds
+        hit = bool(cands) and bool(np.any(box_iou_matrix(cands, [target], corrected_box_z)[:, 0] >= iou_threshold))
+        hits += hit
+        successes += hit and len(preds) == 1
+        pred_total += len(preds)
+        tp = int(hit) if gts is None else _full_gt_tp(preds, gts[sid], iou_threshold, corrected_box_z)
+        tp_total += tp
+        fp_total += len(preds) - tp
+    n = len(scene_ids)
+    return {
+        "intensity": s,
+        "num_scenes": n,
+        "hit_rate": hits / n,
+        "success_rate": successes / n,
+        "fp_per_scene": fp_total / n,
+        "precision": tp_total / pred_total if pred_total else None,
+        "num_pred": pred_total,
+        "missing_predictions": missing,
+    }
+
+
+def _full_gt_tp(preds: list, gt: list, iou_threshold: float, corrected_box_z: bool) -> int:
+    """Predicted boxes matched (per class, Hungarian) against the scene's full ground truth."""
+    tp = 0
+    for name in {b.class_name for b in preds}:
+        p = [b for b in preds if b.class_name == name]
+        g = [b for b in gt if b.class_name == name]
+        tp += match(box_iou_matrix(p, g, corrected_box_z), iou_threshold).tuple.tp
+    return tp
+
+
+def _add_deltas(per_intensity: dict, ref: Optional[dict]) -> None:
+    """``delta_fp`` and ``precision_drop`` of every entry against the reference entry (None without it)."""
     for entry in per_intensity.values():
         entry["delta_fp"] = entry["fp_per_scene"] - ref["fp_per_scene"] if ref else None
         entry["precision_drop"] = (
@@ -201,21 +250,6 @@ def evaluate_controllability(
             if ref and ref["precision"] is not None and entry["precision"] is not None
             else None
         )
-    return {
-        "intensities": [intensity_key(s) for s in intensities],
-        "reference": intensity_key(reference),
-        "per_intensity": per_intensity,
-        "scene_ids": scene_ids,
-        "unmapped_classes": dict(sorted(unmapped.items())),
-        "parse_warnings": parse_warnings,
-        "settings": {
-            "iou_threshold": iou_threshold,
-            "same_class": same_class,
-            "full_gt": gt_dir is not None,
-            "corrected_box_z": corrected_box_z,
-            "minimum_scale": minimum_scale,
-        },
-    }
 
 
 def format_controllability(result: dict) -> str:

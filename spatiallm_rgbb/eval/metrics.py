@@ -162,6 +162,44 @@ def run_evaluation(
     scene_ids = list(scene_ids)
     if not scene_ids:
         raise ValueError("scene_ids lists no scenes")
+    gts, preds, missing_pred, parse_warnings = _read_scenes(scene_ids, gt_dir, pred_dir)
+
+    unmapped = {"pred": Counter(), "gt": Counter()}
+    mapped = {side: {sid: map_box_classes(lay.bboxes, class_map, unmapped[side]) for sid, lay in src.items()}
+              for side, src in (("pred", preds), ("gt", gts))}
+    box_classes = _box_classes(box_classes, class_map, mapped["gt"])
+    tally = _Tally()
+    options = dict(thresholds=thresholds, corrected_distance=corrected_distance, corrected_box_z=corrected_box_z,
+                   minimum_scale=minimum_scale, parallel_tolerance=parallel_tolerance, dist_tolerance=dist_tolerance)
+    scenes = [_score_scene(sid, {side: mapped[side][sid] for side in ("pred", "gt")}, preds[sid], gts[sid],
+                           box_classes, tally, **options) for sid in scene_ids]
+
+    reports = {
+        "missing_predictions": missing_pred,
+        "parse_warnings": parse_warnings,
+        "unknown_classes": {
+            "unmapped": {k: dict(sorted(v.items())) for k, v in unmapped.items()},
+            "not_evaluated": {k: dict(sorted(v.items())) for k, v in tally.not_evaluated.items()},
+        },
+        "excluded_layout": {k: dict(sorted(v.items())) for k, v in tally.excluded.items()},
+        "degenerate_planes": tally.degenerate,
+        "raised_to_minimum_scale": tally.small,
+    }
+    settings = {
+        "thresholds": list(thresholds),
+        "corrected_distance": bool(corrected_distance),
+        "corrected_box_z": bool(corrected_box_z),
+        "minimum_scale": minimum_scale,
+        "parallel_tolerance": parallel_tolerance,
+        "dist_tolerance": dist_tolerance,
+        "label_mapping": class_map is not None,
+    }
+    return EvalRun(scenes, thresholds, LAYOUT_CLASSES, box_classes, reports, settings, gts, preds)
+
+
+def _read_scenes(scene_ids: Sequence[str], gt_dir: str, pred_dir: str) -> tuple:
+    """``(gts, preds, missing_predictions, parse_warnings)``: every scene's layouts, a missing prediction as an
+    empty layout. Raises when a GT file is missing or when not one scene has a prediction file."""
     paths = {sid: (scene_file(gt_dir, sid, "gt_dir"), scene_file(pred_dir, sid, "pred_dir")) for sid in scene_ids}
     gts: dict[str, Layout] = {}
     preds: dict[str, Layout] = {}
@@ -192,83 +230,73 @@ def run_evaluation(
             f"pred_dir {pred_dir!r} holds no prediction file for any of the {len(scene_ids)} scene(s) "
             f"(expected <scene_id>.txt, e.g. {paths[scene_ids[0]][1]!r}); is it the right folder?"
         )
+    return gts, preds, missing_pred, parse_warnings
 
-    unmapped = {"pred": Counter(), "gt": Counter()}
-    mapped = {side: {sid: map_box_classes(lay.bboxes, class_map, unmapped[side]) for sid, lay in src.items()}
-              for side, src in (("pred", preds), ("gt", gts))}
+
+def _box_classes(box_classes: Optional[Sequence[str]], class_map: Optional[Mapping[str, str]],
+                 mapped_gt: Mapping[str, list]) -> tuple:
+    """The evaluated box classes (see :func:`run_evaluation`), in order, without duplicates."""
     if box_classes is None:
         if class_map is not None:
             box_classes = SPATIALLM_EVAL_20
         else:
-            box_classes = sorted({b.class_name for boxes in mapped["gt"].values() for b in boxes})
+            box_classes = sorted({b.class_name for boxes in mapped_gt.values() for b in boxes})
     elif class_map is None:  # names are compared after SpatialLM's "_" -> " " normalisation
         box_classes = [c.replace("_", " ") for c in box_classes]
     box_classes = tuple(dict.fromkeys(box_classes))
     overlap = set(box_classes) & set(LAYOUT_CLASSES)
     if overlap:
         raise ValueError(f"box classes {sorted(overlap)} collide with the layout class names {LAYOUT_CLASSES}")
+    return box_classes
+
+
+@dataclass
+class _Tally:
+    """What :func:`run_evaluation` reports beside the scores, summed over the scenes."""
+
+    not_evaluated: dict = field(default_factory=lambda: {"pred": Counter(), "gt": Counter()})
+    small: dict = field(default_factory=lambda: {"pred": 0, "gt": 0})
+    excluded: dict = field(default_factory=lambda: {"pred": Counter(), "gt": Counter()})
+    degenerate: list = field(default_factory=list)
+
+
+def _score_scene(sid: str, mapped: Mapping[str, list], pred: Layout, gt: Layout, box_classes: tuple, tally: _Tally,
+                 thresholds: Sequence[float], corrected_distance: bool, corrected_box_z: bool, minimum_scale: float,
+                 parallel_tolerance: float, dist_tolerance: float) -> "SceneResult":
+    """One scene's matches per layout and box class at every threshold (the tally collects its reports)."""
     evaluated = set(box_classes)
+    boxes = {}
+    for side in ("pred", "gt"):
+        kept = []
+        for b in mapped[side]:
+            if b.class_name in evaluated:
+                kept.append(b)
+            else:
+                tally.not_evaluated[side][b.class_name] += 1
+        tally.small[side] += _count_small(kept, minimum_scale)
+        boxes[side] = with_minimum_scale(kept, minimum_scale)
+    elements = {side: _layout_elements(lay, tally.excluded[side]) for side, lay in (("pred", pred), ("gt", gt))}
 
-    not_evaluated = {"pred": Counter(), "gt": Counter()}
-    small = {"pred": 0, "gt": 0}
-    excluded = {"pred": Counter(), "gt": Counter()}
-    degenerate: list[dict] = []
-    scenes: list[SceneResult] = []
-    for sid in scene_ids:
-        boxes = {}
-        for side in ("pred", "gt"):
-            kept = []
-            for b in mapped[side][sid]:
-                if b.class_name in evaluated:
-                    kept.append(b)
-                else:
-                    not_evaluated[side][b.class_name] += 1
-            small[side] += _count_small(kept, minimum_scale)
-            boxes[side] = with_minimum_scale(kept, minimum_scale)
-        elements = {side: _layout_elements(lay, excluded[side]) for side, lay in (("pred", preds[sid]), ("gt", gts[sid]))}
-
-        classes: dict[str, ClassResult] = {}
-        for name in LAYOUT_CLASSES:
-            p, g = elements["pred"][name], elements["gt"][name]
-            iou, bad = plane_iou_matrix(
-                [c for _, c in p], [c for _, c in g], parallel_tolerance, dist_tolerance, corrected_distance
-            )
-            if bad:
-                degenerate.append({
-                    "scene": sid, "class": name, "pairs": len(bad),
-                    "pred_ids": sorted({p[i][0].id for i, _ in bad}),
-                    "gt_ids": sorted({g[j][0].id for _, j in bad}),
-                })
-            widths = np.array([float(e.width) for e, _ in g]) if name != "wall" else None
-            classes[name] = ClassResult(len(p), len(g), {t: match(iou, t) for t in thresholds}, widths)
-        for name in box_classes:
-            p = [b for b in boxes["pred"] if b.class_name == name]
-            g = [b for b in boxes["gt"] if b.class_name == name]
-            iou = box_iou_matrix(p, g, corrected_z=corrected_box_z)
-            classes[name] = ClassResult(len(p), len(g), {t: match(iou, t) for t in thresholds})
-        scenes.append(SceneResult(sid, classes, len(boxes["gt"])))
-
-    reports = {
-        "missing_predictions": missing_pred,
-        "parse_warnings": parse_warnings,
-        "unknown_classes": {
-            "unmapped": {k: dict(sorted(v.items())) for k, v in unmapped.items()},
-            "not_evaluated": {k: dict(sorted(v.items())) for k, v in not_evaluated.items()},
-        },
-        "excluded_layout": {k: dict(sorted(v.items())) for k, v in excluded.items()},
-        "degenerate_planes": degenerate,
-        "raised_to_minimum_scale": small,
-    }
-    settings = {
-        "thresholds": list(thresholds),
-        "corrected_distance": bool(corrected_distance),
-        "corrected_box_z": bool(corrected_box_z),
-        "minimum_scale": minimum_scale,
-        "parallel_tolerance": parallel_tolerance,
-        "dist_tolerance": dist_tolerance,
-        "label_mapping": class_map is not None,
-    }
-    return EvalRun(scenes, thresholds, LAYOUT_CLASSES, box_classes, reports, settings, gts, preds)
+    classes: dict[str, ClassResult] = {}
+    for name in LAYOUT_CLASSES:
+        p, g = elements["pred"][name], elements["gt"][name]
+        iou, bad = plane_iou_matrix(
+            [c for _, c in p], [c for _, c in g], parallel_tolerance, dist_tolerance, corrected_distance
+        )
+        if bad:
+            tally.degenerate.append({
+                "scene": sid, "class": name, "pairs": len(bad),
+                "pred_ids": sorted({p[i][0].id for i, _ in bad}),
+                "gt_ids": sorted({g[j][0].id for _, j in bad}),
+            })
+        widths = np.array([float(e.width) for e, _ in g]) if name != "wall" else None
+        classes[name] = ClassResult(len(p), len(g), {t: match(iou, t) for t in thresholds}, widths)
+    for name in box_classes:
+        p = [b for b in boxes["pred"] if b.class_name == name]
+        g = [b for b in boxes["gt"] if b.class_name == name]
+        iou = box_iou_matrix(p, g, corrected_z=corrected_box_z)
+        classes[name] = ClassResult(len(p), len(g), {t: match(iou, t) for t in thresholds})
+    return SceneResult(sid, classes, len(boxes["gt"]))
 
 
 def summarize(run: EvalRun, scene_ids: Optional[Sequence[str]] = None) -> dict:

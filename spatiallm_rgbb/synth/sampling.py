@@ -99,31 +99,56 @@ def _random_colours(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.where(grey[:, None], greys, anys)
 
 
+@dataclass
+class _Solids:
+    """Axis boxes (centres, half sizes, yaws) that hide surfaces: door/window holes and furniture parts."""
+
+    centers: list
+    halves: list
+    yaws: list
+    owners: list
+
+
 def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator, cfg: SceneConfig) -> SampledCloud:
     """Sample the plan's walls, openings, floors (and ceiling) and the boxes' parts.
 
     Instance ids: wall i -> i; opening j (doors then windows, as ``plan.openings``) -> n_walls + j;
     box k -> n_walls + n_openings + k. Points of floors/ceilings get -1.
 
-    Long on purpose (over 80 lines): one pass over the surfaces in a fixed order of random draws; splitting it
-    must keep that order exactly, or every seeded scene (and every dataset written so far) changes.
+    One pass over the surfaces in a fixed order of random draws (the steps below draw in exactly this order; a
+    change of order would change every seeded scene and every dataset written so far).
     """
-    walls, openings = plan.walls, plan.openings
-    nw, no = len(walls), len(openings)
     low = rng.random() < cfg.low_support_prob
     factor = float(rng.uniform(*cfg.low_support_factor)) if low else 1.0
     ceiling = bool(rng.random() < cfg.ceiling_prob)
     F = _Faces(rng, cfg, cfg.points_per_m2 * factor)
-    H = plan.height
+    face_surface = _add_walls(F, plan, ceiling)
+    rooms_floor_sid = [F.new_surface() for _ in plan.rooms]
+    holes = _add_openings(F, plan, cfg, face_surface, rooms_floor_sid)
+    parts = _add_furniture(F, boxes, rng, len(plan.walls) + len(plan.openings))
+    pts, a = F.sample()
+    pts, a = _add_floors(F, plan, ceiling, rooms_floor_sid, pts, a, rng, cfg)
+    keep = ~_hidden(pts, a["tag"], a["owner"], plan, holes, parts)
+    sel = _dropouts(pts, keep, plan, rng, cfg)
+    pts = pts[sel] + rng.normal(0.0, cfg.noise_std, size=(len(sel), 3))
+    base_colours = _random_colours(rng, len(F.surface_jitter))
+    col = base_colours[a["surf"][sel]] + rng.normal(0.0, cfg.colour_noise_std, size=(len(sel), 3))
+    colors = np.clip(np.rint(col), 0, 255).astype(np.uint8)
+    return SampledCloud(pts.astype(np.float32), colors, a["group"][sel].astype(np.int64),
+                        a["inst"][sel].astype(np.int64), factor)
 
+
+def _add_walls(F: _Faces, plan: FloorPlan, ceiling: bool) -> dict[tuple[int, int], int]:
+    """Every wall's visible faces (inner faces of exterior walls extended only round reflex corners) and, without
+    a ceiling, its top; returns the surface id of each ``(wall, side)`` face."""
     from shapely.geometry import Point
 
     def footprint_contains(xy) -> bool:
         return bool(plan.footprint.contains(Point(float(xy[0]), float(xy[1]))))
 
-    # walls: faces, tops
+    H = plan.height
     face_surface: dict[tuple[int, int], int] = {}
-    for i, w in enumerate(walls):
+    for i, w in enumerate(plan.walls):
         d, n = _v3(w.direction), _v3(w.normal)
         start = _v3(w.a) - d * w.ext
         span = d * (w.length + 2 * w.ext)
@@ -145,14 +170,18 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
             sid = F.new_surface()
             F.add(start - n * w.thickness / 2 + np.array([0.0, 0.0, H]), span, n * w.thickness,
                   group=WALL, inst=i, surf=sid, tag=_WALL_TOP, owner=i)
+    return face_surface
 
-    # openings: reveals, door leaves, window panes; floor thresholds under doors
-    rooms_floor_sid = [F.new_surface() for _ in plan.rooms]
-    holes_c, holes_h, holes_y = [], [], []
-    for j, o in enumerate(openings):
+
+def _add_openings(F: _Faces, plan: FloorPlan, cfg: SceneConfig, face_surface: dict, rooms_floor_sid: list) -> _Solids:
+    """Reveals, door leaves, window panes and floor thresholds under doors (or, with ``invisible_openings``, faces
+    flush with the wall that differ only in label); returns the holes they cut into their walls."""
+    walls = plan.walls
+    holes = _Solids([], [], [], [])
+    for j, o in enumerate(plan.openings):
         w = walls[o.wall]
         d, n = _v3(w.direction), _v3(w.normal)
-        inst = nw + j
+        inst = len(walls) + j
         t2 = w.thickness / 2
         inner_side = w.inward if w.exterior else 1
         reveal_sid = face_surface.get((o.wall, inner_side), face_surface.get((o.wall, -inner_side)))
@@ -168,32 +197,32 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
                 if (o.wall, side) in face_surface:
                     F.add(base + n * side * t2, d * o.width, up, group=OPENING, inst=inst, surf=face_surface[(o.wall, side)],
                           tag=_OPENING)
-            c = o.center(walls)
-            holes_c.append(c)
-            holes_h.append([o.width / 2, t2 + 0.02, o.height / 2])
-            holes_y.append(w.yaw)
-            continue
-        for du in (0.0, o.width):  # jambs
-            F.add(base + d * du + n * n_lo, depth, up, group=OPENING, inst=inst, surf=reveal_sid, tag=_OPENING)
-        F.add(base + up + n * n_lo, d * o.width, depth, group=OPENING, inst=inst, surf=reveal_sid, tag=_OPENING)
-        if o.kind == "window":
-            F.add(base + n * n_lo, d * o.width, depth, group=OPENING, inst=inst, surf=reveal_sid, tag=_OPENING)
-        if o.leaf_offset is not None:
-            sid = F.new_surface()
-            pane = cfg.window_pane_density if o.kind == "window" else 1.0
-            F.add(base + n * o.leaf_offset, d * o.width, up, group=OPENING, inst=inst, surf=sid, tag=_OPENING, factor=pane)
-        if o.kind == "door":
-            room = _room_beside(plan, o)
-            F.add(base + n * n_lo, d * o.width, depth, group=OTHER, inst=-1, surf=rooms_floor_sid[room], tag=_FLOOR)
-        c = o.center(walls)
-        holes_c.append(c)
-        holes_h.append([o.width / 2, t2 + 0.02, o.height / 2])
-        holes_y.append(w.yaw)
+        else:
+            for du in (0.0, o.width):  # jambs
+                F.add(base + d * du + n * n_lo, depth, up, group=OPENING, inst=inst, surf=reveal_sid, tag=_OPENING)
+            F.add(base + up + n * n_lo, d * o.width, depth, group=OPENING, inst=inst, surf=reveal_sid, tag=_OPENING)
+            if o.kind == "window":
+                F.add(base + n * n_lo, d * o.width, depth, group=OPENING, inst=inst, surf=reveal_sid, tag=_OPENING)
+            if o.leaf_offset is not None:
+                sid = F.new_surface()
+                pane = cfg.window_pane_density if o.kind == "window" else 1.0
+                F.add(base + n * o.leaf_offset, d * o.width, up, group=OPENING, inst=inst, surf=sid, tag=_OPENING,
+                      factor=pane)
+            if o.kind == "door":
+                room = _room_beside(plan, o)
+                F.add(base + n * n_lo, d * o.width, depth, group=OTHER, inst=-1, surf=rooms_floor_sid[room], tag=_FLOOR)
+        holes.centers.append(o.center(walls))
+        holes.halves.append([o.width / 2, t2 + 0.02, o.height / 2])
+        holes.yaws.append(w.yaw)
+    return holes
 
-    # furniture parts
-    part_c, part_h, part_y, part_owner = [], [], [], []
+
+def _add_furniture(F: _Faces, boxes: list[BoxGeom], rng: np.random.Generator, first_inst: int) -> _Solids:
+    """Every box's parts (legs may take their own colour), all faces but those resting on the floor; returns the
+    parts as solids (each its own owner)."""
+    parts = _Solids([], [], [], [])
     for k, b in enumerate(boxes):
-        inst = nw + no + k
+        inst = first_inst + k
         main_sid = F.new_surface()
         leg_sid = F.new_surface() if rng.random() < 0.5 else main_sid
         centers, sizes, is_leg = furniture_parts(CATALOG[b.class_name][3], b.size, rng)
@@ -201,65 +230,76 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
         for pc, ps, leg in zip(centers, sizes, is_leg):
             wc = np.array([b.center[0] + cy * pc[0] - sy * pc[1], b.center[1] + sy * pc[0] + cy * pc[1], b.center[2] + pc[2]])
             half = ps / 2
-            pid = len(part_c)
-            part_c.append(wc)
-            part_h.append(half)
-            part_y.append(b.yaw)
-            part_owner.append(pid)
+            pid = len(parts.centers)
+            parts.centers.append(wc)
+            parts.halves.append(half)
+            parts.yaws.append(b.yaw)
+            parts.owners.append(pid)
             for origin, u, v in _box_faces(wc, half, b.yaw, skip_bottom=wc[2] - half[2] < 0.005):
                 F.add(origin, u, v, group=FURNITURE, inst=inst, surf=leg_sid if leg else main_sid, tag=_FURN, owner=pid)
+    return parts
 
-    pts, a = F.sample()
 
-    # floors and ceilings
-    extra_pts, extra_surf, extra_tag = [pts], [a["surf"]], [a["tag"]]
-    extra_group, extra_inst, extra_owner = [a["group"]], [a["inst"]], [a["owner"]]
+def _add_floors(F: _Faces, plan: FloorPlan, ceiling: bool, rooms_floor_sid: list, pts: np.ndarray, a: dict,
+                rng: np.random.Generator, cfg: SceneConfig) -> tuple:
+    """The sampled faces plus every room's free floor (and ceiling) and the optional outside ground strip:
+    ``(points, {surf, tag, group, inst, owner})``."""
+    keys = ("surf", "tag", "group", "inst", "owner")
+    chunks = [pts]
+    cols = {k: [a[k]] for k in keys}
+
+    def append(p: np.ndarray, surf: int, tag: int) -> None:
+        chunks.append(p)
+        for k, val in zip(keys, (surf, tag, OTHER, -1, -1)):
+            cols[k].append(np.full(len(p), val, dtype=np.int64))
+
     for r, free in enumerate(plan.free):
         layers = [(0.0, rooms_floor_sid[r], _FLOOR)]
         if ceiling:
-            layers.append((H, F.new_surface(), _CEIL))
+            layers.append((plan.height, F.new_surface(), _CEIL))
         for z, sid, tag in layers:
-            p = sample_polygon(free, z, F.base * F.surface_jitter[sid], rng)
-            extra_pts.append(p)
-            for lst, val in ((extra_surf, sid), (extra_tag, tag), (extra_group, OTHER), (extra_inst, -1), (extra_owner, -1)):
-                lst.append(np.full(len(p), val, dtype=np.int64))
+            append(sample_polygon(free, z, F.base * F.surface_jitter[sid], rng), sid, tag)
     if cfg.room_offset[1] > 0:  # sparse outside ground on the low x / y sides: the room is not at the shift origin
         ground_sid = F.new_surface()
-        p = _outside_ground(np.concatenate(extra_pts), rng, cfg, F.base * F.surface_jitter[ground_sid])
-        extra_pts.append(p)
-        for lst, val in ((extra_surf, ground_sid), (extra_tag, _FLOOR), (extra_group, OTHER), (extra_inst, -1),
-                         (extra_owner, -1)):
-            lst.append(np.full(len(p), val, dtype=np.int64))
-    pts = np.concatenate(extra_pts)
-    surf, tag = np.concatenate(extra_surf), np.concatenate(extra_tag)
-    group, inst, owner = np.concatenate(extra_group), np.concatenate(extra_inst), np.concatenate(extra_owner)
+        append(_outside_ground(np.concatenate(chunks), rng, cfg, F.base * F.surface_jitter[ground_sid]), ground_sid,
+               _FLOOR)
+    return np.concatenate(chunks), {k: np.concatenate(v) for k, v in cols.items()}
 
-    # hidden surfaces
+
+def _hidden(pts: np.ndarray, tag: np.ndarray, owner: np.ndarray, plan: FloorPlan, holes: _Solids,
+            parts: _Solids) -> np.ndarray:
+    """(N,) bool: points on surfaces hidden by geometry (a wall face inside another wall or a hole, a wall top
+    under an earlier wall, anything pressed against furniture, furniture faces touching another part or a wall)."""
+    walls = plan.walls
     drop = np.zeros(len(pts), dtype=bool)
     wc = np.array([w.solid()[0] for w in walls])
     wh = np.array([w.solid()[1] for w in walls])
     wy = np.array([w.solid()[2] for w in walls])
-    wall_pts = tag == _WALL_FACE
-    idx = np.flatnonzero(wall_pts)
-    drop[idx] |= inside_boxes_mask(pts[idx], wc, wh, wy, pad=-0.001, point_owner=owner[idx], box_owner=np.arange(nw))
-    if holes_c:
-        drop[idx] |= inside_boxes_mask(pts[idx], np.array(holes_c), np.array(holes_h), np.array(holes_y))
+    idx = np.flatnonzero(tag == _WALL_FACE)
+    drop[idx] |= inside_boxes_mask(pts[idx], wc, wh, wy, pad=-0.001, point_owner=owner[idx],
+                                   box_owner=np.arange(len(walls)))
+    if holes.centers:
+        drop[idx] |= inside_boxes_mask(pts[idx], np.array(holes.centers), np.array(holes.halves), np.array(holes.yaws))
     tops = np.flatnonzero(tag == _WALL_TOP)
     wh_tall = wh + np.array([0.0, 0.0, 0.01])
-    for i in range(1, nw):
+    for i in range(1, len(walls)):
         ti = tops[owner[tops] == i]
         drop[ti] |= inside_boxes_mask(pts[ti], wc[:i], wh_tall[:i], wy[:i], pad=-0.001)
-    if part_c:
-        pc_, ph_, py_ = np.array(part_c), np.array(part_h), np.array(part_y)
+    if parts.centers:
+        pc_, ph_, py_ = np.array(parts.centers), np.array(parts.halves), np.array(parts.yaws)
         non_furn = np.flatnonzero(tag != _FURN)
         drop[non_furn] |= inside_boxes_mask(pts[non_furn], pc_, ph_, py_, pad=_OCCLUSION_PAD)
         furn = np.flatnonzero(tag == _FURN)
         drop[furn] |= inside_boxes_mask(pts[furn], pc_, ph_, py_, pad=_FURN_TOUCH_PAD,
-                                        point_owner=owner[furn], box_owner=np.array(part_owner))
+                                        point_owner=owner[furn], box_owner=np.array(parts.owners))
         drop[furn] |= inside_boxes_mask(pts[furn], wc, wh, wy, pad=_FURN_WALL_PAD)
-    keep = ~drop
+    return drop
 
-    # holes and occlusion-like dropouts
+
+def _dropouts(pts: np.ndarray, keep: np.ndarray, plan: FloorPlan, rng: np.random.Generator,
+              cfg: SceneConfig) -> np.ndarray:
+    """Indices of the kept points after small holes and occlusion-like blobs, the ``max_points`` cap and a
+    shuffle."""
     area = sum(f.area for f in plan.free)
     n_small = int(round(rng.uniform(cfg.small_holes[0], cfg.small_holes[1]) * area / 10.0))
     n_big = int(rng.integers(int(cfg.occluders[0]), int(cfg.occluders[1]) + 1))
@@ -269,18 +309,12 @@ def sample_scene(plan: FloorPlan, boxes: list[BoxGeom], rng: np.random.Generator
         radii = np.concatenate([rng.uniform(*cfg.small_hole_radius, size=n_small), rng.uniform(*cfg.occluder_radius, size=n_big)])
         in_small = blob_mask(pts, centres[:n_small], radii[:n_small])
         in_big = blob_mask(pts, centres[n_small:], radii[n_small:])
-        keep &= ~in_small
+        keep = keep & ~in_small
         keep &= ~(in_big & (rng.random(len(pts)) >= cfg.occluder_keep))
     sel = np.flatnonzero(keep)
     if cfg.max_points is not None and len(sel) > cfg.max_points:
         sel = np.sort(rng.choice(sel, size=int(cfg.max_points), replace=False))
-    sel = sel[rng.permutation(len(sel))]
-
-    pts = pts[sel] + rng.normal(0.0, cfg.noise_std, size=(len(sel), 3))
-    base_colours = _random_colours(rng, len(F.surface_jitter))
-    col = base_colours[surf[sel]] + rng.normal(0.0, cfg.colour_noise_std, size=(len(sel), 3))
-    colors = np.clip(np.rint(col), 0, 255).astype(np.uint8)
-    return SampledCloud(pts.astype(np.float32), colors, group[sel].astype(np.int64), inst[sel].astype(np.int64), factor)
+    return sel[rng.permutation(len(sel))]
 
 
 def _outside_ground(pts: np.ndarray, rng: np.random.Generator, cfg: SceneConfig, density: float) -> np.ndarray:
