@@ -22,6 +22,7 @@ import glob
 import importlib
 import json
 import shlex
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -42,8 +43,16 @@ TINY_TIER2 = dict(steps=2, batch_size=1, warmup_steps=1, warm_steps=2, test_scen
                   workers=0, save_every=0, max_new_tokens=6, llm_overrides={}, point_overrides={})
 
 
+# tier 1 (the readout module's BenchConfig readout_* fields): the same reading scenes and encoder as tier 2
+GPU_TIER1 = dict(n_scenes=960, split=(0.75, 0.05, 0.2), readout_steps=1500, readout_seeds=(0, 1, 2),
+                 readout_test_scenes=48, jobs=4, threads=2, point_overrides=GPU_POINT)
+TINY_TIER1 = dict(n_scenes=10, split=(0.7, 0.0, 0.3), readout_steps=2, readout_seeds=(0,),
+                  readout_variants=("raw", "rgbb_noshift"), readout_test_scenes=3, jobs=1, threads=1,
+                  point_overrides={})
+
+
 def find_readout():
-    """``run_readout`` of the tier-1 module (``spatiallm_rgbb.bench.readout*``), or None."""
+    """The tier-1 module (``spatiallm_rgbb.bench.readout*`` with ``run_readout``), or None."""
     pkg = importlib.import_module("spatiallm_rgbb.bench")
     for path in sorted(glob.glob(str(Path(pkg.__file__).parent / "readout*.py"))):
         mod = importlib.import_module(f"spatiallm_rgbb.bench.{Path(path).stem}")
@@ -52,21 +61,33 @@ def find_readout():
     return None
 
 
+def tier1_config(args):
+    """The BenchConfig tier 1 runs with (reading scenes with invisible openings, num_bins 320)."""
+    from spatiallm_rgbb.bench.config import BenchConfig
+
+    knobs = dict(TINY_TIER1 if args.tiny else GPU_TIER1)
+    if args.seeds:
+        knobs["readout_seeds"] = tuple(args.seeds)
+    return BenchConfig(out_dir=str(Path(args.work) / "tier1"), scene_preset="reading",
+                       scene_overrides={"invisible_openings": True}, num_bins=320, readout=True, **knobs)
+
+
 def run_tier1(args, device: str, log) -> Dict[str, Any]:
     mod = find_readout()
     if mod is None:
         return {"status": "not run: no spatiallm_rgbb/bench/readout*.py with run_readout in this checkout"}
-    cfg_cls = getattr(mod, "ReadoutConfig", None)
-    if cfg_cls is None:
-        return {"status": f"not run: {mod.__name__} has run_readout but no ReadoutConfig"}
-    preset = "tiny" if args.tiny else "gpu"
-    maker = getattr(cfg_cls, preset, None)
-    work = str(Path(args.work) / "tier1")
-    cfg = maker(out_dir=work) if callable(maker) else cfg_cls(out_dir=work)
+    from spatiallm_rgbb.bench.config import BenchConfig
+
+    if not hasattr(BenchConfig(), "readout_steps"):
+        return {"status": f"not run: {mod.__name__}.run_readout found but BenchConfig has no readout_* fields"}
+    cfg = tier1_config(args)
     t0 = time.perf_counter()
     result = mod.run_readout(cfg, device=device, log=log)
-    return {"status": "ok", "module": mod.__name__, "preset": preset if callable(maker) else "default",
-            "wall_time_s": time.perf_counter() - t0, "result": result}
+    out = Path(args.out)
+    for path in (result.get("report") or {}).values():  # tier 1's markdown / plot beside tier 2's
+        if path and Path(path).is_file():
+            shutil.copy(path, out / Path(path).name)
+    return {"status": "ok", "module": mod.__name__, "wall_time_s": time.perf_counter() - t0, "result": result}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

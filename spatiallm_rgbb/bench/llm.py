@@ -559,14 +559,19 @@ def run_arms(cfg: LLMConfig, names: Sequence[str], seeds: Sequence[int], held: H
     return results, skipped
 
 
-def _arms_worker(payload) -> List[str]:
-    """One seed's arms in a spawned process (:func:`run_llm` with ``parallel_seeds``)."""
-    cfg_dict, names, seed, device, deadline = payload
-    cfg = LLMConfig.from_dict(cfg_dict)
-    torch.set_num_threads(int(cfg.threads))
-    held = prepare_held_out(cfg, log=lambda s: None)
-    _, skipped = run_arms(cfg, names, [seed], held, device, lambda s: print(s, flush=True), deadline)
-    return skipped
+def _arms_worker(cfg_dict, names, seed, device, deadline, queue) -> None:
+    """One seed's arms in a spawned process (:func:`run_llm` with ``parallel_seeds``); puts the skipped arms, or
+    the error text, on ``queue``."""
+    try:
+        cfg = LLMConfig.from_dict(cfg_dict)
+        torch.set_num_threads(int(cfg.threads))
+        held = prepare_held_out(cfg, log=lambda s: None)
+        _, skipped = run_arms(cfg, names, [seed], held, device, lambda s: print(s, flush=True), deadline)
+        queue.put((seed, skipped, None))
+    except BaseException as exc:  # noqa: BLE001 - reported by the parent
+        import traceback
+
+        queue.put((seed, [], f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
 
 
 def _run_arm_sets(cfg: LLMConfig, names: Sequence[str], held: Held, device, log: Log, deadline: Optional[float],
@@ -575,9 +580,19 @@ def _run_arm_sets(cfg: LLMConfig, names: Sequence[str], held: Held, device, log:
         return run_arms(cfg, names, cfg.seeds, held, device, log, deadline)
     import multiprocessing as mp
 
-    with mp.get_context("spawn").Pool(len(cfg.seeds)) as pool:
-        skipped = sum(pool.map(_arms_worker, [(cfg.to_dict(), list(names), s, str(device), deadline)
-                                              for s in cfg.seeds]), [])
+    ctx = mp.get_context("spawn")  # CUDA in the children; not daemonic, so their DataLoader workers may fork
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=_arms_worker, args=(cfg.to_dict(), list(names), s, str(device), deadline, queue))
+             for s in cfg.seeds]
+    for p in procs:
+        p.start()
+    got = [queue.get() for _ in procs]
+    for p in procs:
+        p.join()
+    errors = [f"seed {s}: {e}" for s, _, e in got if e]
+    if errors:
+        raise RuntimeError("tier-2 arms failed:\n" + "\n".join(errors))
+    skipped = [a for _, sk, _ in sorted(got, key=lambda g: g[0]) for a in sk]
     results = [r for s in cfg.seeds for v in names if (r := load_arm(cfg, v, s)) is not None]
     return results, skipped
 
@@ -693,3 +708,44 @@ def plot_losses(report: Mapping[str, Any], path: Path) -> None:
 
 
 __all__ = ["LLMConfig", "aggregate", "llm_gate", "run_arm", "run_llm", "warm_encoder"]
+
+
+# ============================================================================================== command line
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``python -m spatiallm_rgbb.bench.llm``: tier 2 on this machine (the CPU run; the GPU run is
+    ``benchmarks/evidence_gpu.py``). Every LLMConfig field can be set with ``--set name=JSON``."""
+    import argparse
+    import shlex
+    import sys
+
+    p = argparse.ArgumentParser(prog="python -m spatiallm_rgbb.bench.llm", description=main.__doc__)
+    p.add_argument("--out", required=True, help="work folder (scenes, warm start, arms; finished ones are reused)")
+    p.add_argument("--report", default=None, help="folder of llm.json / llm.md / llm_loss.png (default --out)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=JSON", help="an LLMConfig field")
+    p.add_argument("--prepare_only", action="store_true", help="held-out data, floors and the warm start only")
+    p.add_argument("--budget_min", type=float, default=None, help="start no arm that would end past this")
+    args = p.parse_args(argv)
+    fields = {"out_dir": args.out, "report_dir": args.report}
+    for item in args.set:
+        name, _, value = item.partition("=")
+        try:
+            fields[name] = json.loads(value)
+        except json.JSONDecodeError:
+            fields[name] = value
+    cfg = LLMConfig(**fields)
+    log = lambda s: print(s, flush=True)  # noqa: E731
+    command = "python -m spatiallm_rgbb.bench.llm " + " ".join(shlex.quote(a) for a in (argv if argv is not None
+                                                                                       else sys.argv[1:]))
+    if args.prepare_only:
+        torch.set_num_threads(int(cfg.threads))
+        held = prepare_held_out(cfg, log)
+        warm_encoder(cfg, held.tokenizer, args.device, log)
+        return 0
+    run_llm(cfg, args.device, log, command=command,
+            budget_s=None if args.budget_min is None else 60 * args.budget_min)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
