@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from spatiallm_rgbb.bench.fresh import FreshScenes, augment_scene, augmentation_params, transform_layout
+from spatiallm_rgbb.bench.fresh import FreshScenes
 from spatiallm_rgbb.bench.prepare import prepare_tokenizer
-from spatiallm_rgbb.data.oracle import oracle_groups
 from spatiallm_rgbb.synth import SceneConfig
-from spatiallm_rgbb.synth.scene import generate_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,42 +55,57 @@ def test_fresh_scenes_workers_split_the_stream(tokenizer, monkeypatch):
     assert seen == [0, 2, 4, 1, 3, 5]  # no index twice across workers
 
 
-@pytest.mark.parametrize("k", [0, 1, 2, 3])
-def test_augmentation_keeps_the_code_on_its_points_and_the_layout_on_the_points(k):
-    scene = generate_scene(11, SceneConfig.tiny().replace(invisible_openings=True))
-    params = {"k": k, "scale": 1.2, "shift": np.array([0.7, -0.4, 0.0])}
-    pts, lay = augment_scene(scene.points, scene.layout, params)
-    assert pts.shape == scene.points.shape
-    # the map itself: a quarter turn per k, scale, shift
-    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][k]
-    expect = 1.2 * np.stack([c * scene.points[:, 0] - s * scene.points[:, 1],
-                             s * scene.points[:, 0] + c * scene.points[:, 1], scene.points[:, 2]], 1) + [0.7, -0.4, 0.0]
-    np.testing.assert_allclose(pts, expect, atol=1e-4)
-    # the layout moved with the points: the oracle code from (augmented points, augmented layout) is the code of
-    # the original scene, exactly for a rigid map; with a scale the oracle's absolute tolerances (3 cm box margin,
-    # wall thickness band) do not scale, hence the tolerance there
-    before = oracle_groups(scene.points, scene.layout)
-    rigid = {"k": k, "scale": 1.0, "shift": params["shift"]}
-    assert np.mean(oracle_groups(*augment_scene(scene.points, scene.layout, rigid)) == before) > 0.9995
-    assert np.mean(oracle_groups(pts, lay) == before) > 0.99
-    for w0, w1 in zip(scene.layout.walls, lay.walls):
-        assert math.isclose(w1.height, 1.2 * w0.height) and math.isclose(math.hypot(w1.bx - w1.ax, w1.by - w1.ay),
-                                                                         1.2 * w0.length, rel_tol=1e-9)
-    for b0, b1 in zip(scene.layout.bboxes, lay.bboxes):
-        turn = (b1.angle_z - b0.angle_z - k * math.pi / 2) / (2 * math.pi)
-        assert abs(turn - round(turn)) < 1e-9 and -math.pi < b1.angle_z <= math.pi
-    # the answer a sample carries is the augmented layout's, and scale 1 / no turn / no shift is the identity
-    same = transform_layout(scene.layout, 0, 1.0, [0, 0, 0])
-    assert same.to_text() == scene.layout.to_text()
+def _answer_layout(tokenizer, sample, num_bins):
+    """The sample's answer as a metric layout in the shifted frame of its rows."""
+    from spatiallm_rgbb.layout import Layout
+
+    text = tokenizer.decode(sample["labels"][sample["labels"] != -100], skip_special_tokens=True)
+    return Layout.from_text(text).undiscretize(num_bins)
 
 
-def test_augmentation_params_draws():
-    rng = np.random.default_rng(0)
-    draws = [augmentation_params(rng) for _ in range(200)]
-    assert {d["k"] for d in draws} == {0, 1, 2, 3}
-    assert all(0.75 <= d["scale"] <= 1.25 and d["shift"][2] == 0 for d in draws)
-    none = augmentation_params(rng, rotate=False, scale_range=None, translate_m=0.0)
-    assert none["k"] == 0 and none["scale"] == 1.0 and not none["shift"].any()
+def _near_fraction(rows, layout, group, tol):
+    """Share of the rows coded ``group`` (2 wall, 3 opening) lying on a wall / in an opening of ``layout``."""
+    from spatiallm_rgbb.codes import codes_to_groups
+
+    g = codes_to_groups(rows[:, 9:12].numpy())
+    p = rows[g == group][:, 3:6].numpy().astype(float)
+    assert len(p) > 0
+    ok = np.zeros(len(p), dtype=bool)
+    items = list(layout.walls) if group == 2 else list(layout.doors) + list(layout.windows)
+    for it in items:
+        wall = it if group == 2 else layout.wall_of(it)
+        a, b = np.array([wall.ax, wall.ay]), np.array([wall.bx, wall.by])
+        d = (b - a) / max(np.linalg.norm(b - a), 1e-9)
+        rel = p[:, :2] - a
+        along, normal = rel @ d, np.abs(rel @ np.array([-d[1], d[0]]))
+        on_line = normal <= wall.thickness / 2 + tol
+        if group == 2:
+            ends = wall.thickness / 2 + tol  # wall points run past the end points by half the thickness
+            ok |= on_line & (along >= -ends) & (along <= np.linalg.norm(b - a) + ends)
+        else:
+            c = (np.array([it.position_x, it.position_y]) - a) @ d
+            ok |= on_line & (np.abs(along - c) <= it.width / 2 + tol) & (np.abs(p[:, 2] - it.position_z) <= it.height / 2 + tol)
+    return ok.mean()
+
+
+def test_augmentation_keeps_the_code_on_its_points_and_the_layout_on_the_points(tokenizer):
+    """Every wall-coded / opening-coded voxel of an augmented sample lies on a wall / in an opening of the sample's
+    own answer (invisible openings: only the code marks them), and the augmentation does change the samples."""
+    bins = 1280  # 2.5 cm bins: the answer's discretization stays well inside the tolerance
+    aug = FreshScenes(tokenizer, _reading(), "arch", bins, stream_seed=21)
+    plain = FreshScenes(tokenizer, _reading(), "arch", bins, stream_seed=21, augment=False)
+    crossed = []
+    for i in range(4):
+        s_aug, s_plain = aug.sample(i), plain.sample(i)
+        for s in (s_aug, s_plain):
+            lay = _answer_layout(tokenizer, s, bins)
+            assert _near_fraction(s["point_clouds"], lay, 2, 0.06) > 0.995
+            assert _near_fraction(s["point_clouds"], lay, 3, 0.06) > 0.995
+        assert _answer_layout(tokenizer, s_aug, bins).to_text() != _answer_layout(tokenizer, s_plain, bins).to_text()
+        # the check can fail: the augmented points against the un-augmented answer
+        crossed.append(_near_fraction(s_aug["point_clouds"], _answer_layout(tokenizer, s_plain, bins), 3, 0.06))
+    assert min(crossed) < 0.5
+    assert aug.sample(2)["labels"].tolist() == aug.sample(2)["labels"].tolist()  # draws fixed per (stream, index)
 
 
 def test_random_code_keeps_counts_and_points(tokenizer):

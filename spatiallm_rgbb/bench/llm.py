@@ -9,8 +9,8 @@ so the decoder cannot learn a fixed scene set by heart. Flow of :func:`run_llm`:
    training stream uses other seeds); the constant and random floors;
 2. the encoder's warm start (``<out>/warm/encoder.safetensors``, reused while its fingerprint matches): a short
    joint per-token read-out pretraining of the seeded host's point encoder on raw input (9 columns) and fresh
-   scenes, as the joint probe of :mod:`.probe` trains it (linear head, class-balanced BCE), with the targets
-   "the token holds points of group g" for the four groups; or a given ``encoder_init`` file (e.g. tier 1's). One
+   augmented scenes of its own stream, as the joint probe of :mod:`.probe` trains it (linear head,
+   class-balanced BCE), with the targets "the token holds a voxel of group g" for the four groups; or a given ``encoder_init`` file (e.g. tier 1's). One
    warm start for every arm and seed (the stand-in for a released SpatialLM encoder). The decoder is not warm
    started (seeded random, identical across arms for one seed);
 3. the arms: for each seed the host is built from that seed, the warm encoder loaded, the variant's plugin
@@ -46,7 +46,7 @@ import torch
 import torch.nn.functional as F
 
 from .. import RGBBConfig, get_plugin, is_wrapped, wrap
-from ..data.preprocess import preprocess_point_cloud
+from ..codes import codes_to_groups
 from .config import REAL_LLM, BenchConfig
 from .decode import default_max_new_tokens, generate_layouts
 from .evaluate import evaluate_predictions, extent_correlation, other_scene_nll, teacher_forced_nll
@@ -79,8 +79,8 @@ class LLMConfig:
     """Knobs of :func:`run_llm` (module docstring). Units: steps (optimiser updates), metres.
 
     Data: scene_preset / scene_overrides (the generator; ``invisible_openings`` on by default), target (an answer
-    of :data:`~.prepare.TARGETS`), test_scenes, floor_scenes, data_seed (held-out set); augment, rotate,
-    scale_range, translate_m (the training stream's augmentation); prefetch (scenes per seed generated up front,
+    of :data:`~.prepare.TARGETS`), test_scenes, floor_scenes, data_seed (held-out set); augment (SpatialLM's
+    training augmentation on the training stream, :mod:`.fresh`); prefetch (scenes per seed generated up front,
     in ``processes`` worker processes; 0: on the fly), workers (DataLoader workers).
     Host: num_bins, llm_overrides, point_overrides (on the reference host's ``tiny`` preset), base_rgbb.
     Warm start: warm_steps, warm_learning_rate, warm_seed; encoder_init (a safetensors file of
@@ -99,9 +99,6 @@ class LLMConfig:
     floor_scenes: int = 24
     data_seed: int = 0
     augment: bool = True
-    rotate: bool = True
-    scale_range: Optional[Tuple[float, float]] = (0.75, 1.25)
-    translate_m: float = 1.0
     prefetch: int = 0
     processes: int = 1
     workers: int = 0
@@ -144,8 +141,6 @@ class LLMConfig:
                 raise ValueError(f"LLMConfig.{name} must be a positive integer, got {getattr(self, name)!r}")
         if self.test_scenes < 3:
             raise ValueError("LLMConfig.test_scenes must be >= 3 (the extent correlation needs 3 scenes)")
-        if self.scale_range is not None:
-            self.scale_range = tuple(float(x) for x in self.scale_range)
 
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)
@@ -156,8 +151,7 @@ class LLMConfig:
 
     DATA_FIELDS = ("scene_preset", "scene_overrides", "target", "test_scenes", "floor_scenes", "data_seed", "num_bins")
     WARM_FIELDS = DATA_FIELDS[:3] + ("num_bins", "llm_overrides", "point_overrides", "warm_steps",
-                                     "warm_learning_rate", "warm_seed", "encoder_init", "augment", "rotate",
-                                     "scale_range", "translate_m")
+                                     "warm_learning_rate", "warm_seed", "encoder_init", "augment")
 
     def warm_fingerprint(self) -> str:
         return self._hash(self.WARM_FIELDS)
@@ -253,8 +247,7 @@ def prepare_held_out(cfg: LLMConfig, log: Log = print) -> Held:
 def stream(cfg: LLMConfig, tokenizer, seed: int, code: str = "semantic", base: int = _STREAM_BASE) -> FreshScenes:
     """The fresh training stream of model seed ``seed`` (shared by every arm of that seed)."""
     return FreshScenes(tokenizer, scene_config(cfg.bench_config()), cfg.target, cfg.num_bins, base + int(seed),
-                       code=code, augment=cfg.augment, rotate=cfg.rotate, scale_range=cfg.scale_range,
-                       translate_m=cfg.translate_m)
+                       code=code, augment=cfg.augment)
 
 
 # ============================================================================================== warm start
@@ -296,18 +289,16 @@ def warm_encoder(cfg: LLMConfig, tokenizer, device="cpu", log: Log = print) -> D
     model.train()
     losses, t0 = [], time.perf_counter()
     for step in range(int(cfg.warm_steps)):
-        rec = scenes.record(step)
-        pre = preprocess_point_cloud(rec.points, rec.colors, groups=rec.groups, num_bins=cfg.num_bins)
-        rows = torch.as_tensor(pre.point_cloud[:, :HOST_COLUMNS], dtype=torch.float32, device=device)
+        sample = scenes.sample(step)  # augmented like the arms' samples; the code columns give each row's group
+        groups = torch.as_tensor(codes_to_groups(sample["point_clouds"][:, HOST_COLUMNS:].numpy()), device=device)
+        rows = sample["point_clouds"][:, :HOST_COLUMNS].to(device)
         capture.reset()
         with autocast(device, cfg.bf16):
             model(input_ids=ids, point_clouds=rows[None])
         tokens = capture.tokens.float()
         tok = capture.token_of_row(rows.shape[0]).to(device)
-        counts = torch.as_tensor(pre.group_counts, device=device) > 0  # (rows, 4)
         y = torch.zeros(tokens.shape[0], 4, device=device)
-        r, g = counts.nonzero(as_tuple=True)
-        y[tok[r], g] = 1.0
+        y[tok, groups.long()] = 1.0  # the token holds a row of group g
         pos = y.mean(0).clamp_min(1e-3)
         loss = F.binary_cross_entropy_with_logits(head(tokens), y, pos_weight=((1 - pos) / pos).clamp(1.0, 100.0))
         opt.zero_grad(set_to_none=True)
@@ -655,8 +646,8 @@ def render_markdown(report: Mapping[str, Any]) -> str:
     if report.get("command"):
         lines += ["", "Command:", "", "```", report["command"], "```"]
     lines += ["", f"Setup: every training sample a fresh `{cfg['scene_preset']}` scene (overrides "
-              f"{cfg['scene_overrides']}), augmented (90° z-rotations {cfg['rotate']}, scale {cfg['scale_range']}, "
-              f"translation ±{cfg['translate_m']} m) with its code on its points; target `{cfg['target']}`; "
+              f"{cfg['scene_overrides']}), " + ("with SpatialLM's training augmentation (90° z-rotations, scale U(0.75, 1.25), "
+              "train-mode grid sampling)" if cfg["augment"] else "not augmented") + " and its code on its points; target `{cfg['target']}`; "
               f"{cfg['steps']} steps x batch {cfg['batch_size']} per arm at lr {cfg['learning_rate']}; host LLM "
               f"{cfg['llm_overrides']}, encoder {cfg['point_overrides'] or 'tiny preset'}, num_bins {cfg['num_bins']}; "
               f"encoder warm start: {report['warm_start'].get('source')} ({report['warm_start'].get('steps')} steps); "
