@@ -135,6 +135,51 @@ def exclusive_groups(
     return out, conflicts
 
 
+def _view_pixels(v: View, i: int, exclusivity: str, precedence) -> tuple:
+    """One view's valid pixels: ``(xyz (k, 3), group (k,), rgb (k, 3) or None, flat pixel index (k,), (H, W),
+    conflicting valid pixels)``."""
+    pm = np.asarray(v.point_map, dtype=np.float64)
+    if pm.ndim != 3 or pm.shape[2] != 3:
+        raise ValueError(f"{_view_name(v, i)}: point map must have shape (H, W, 3), got {pm.shape}")
+    hw = pm.shape[:2]
+    valid = np.ones(hw, dtype=bool) if v.valid is None else _mask(v, "valid", hw, i)
+    bad = valid & ~np.isfinite(pm).all(axis=2)
+    if bad.any():
+        raise ValueError(
+            f"{_view_name(v, i)}: {int(bad.sum())} valid pixels have non-finite xyz "
+            f"(first at pixel {tuple(int(x) for x in np.argwhere(bad)[0])}); mark them invalid"
+        )
+    grp, conf = exclusive_groups(
+        _mask(v, "furniture", hw, i), _mask(v, "wall", hw, i), _mask(v, "opening", hw, i),
+        exclusivity, precedence,
+    )
+    sel = np.flatnonzero(valid.reshape(-1))
+    rgb = None
+    if v.image is not None:
+        img = np.asarray(v.image)
+        if img.shape != hw + (3,):
+            raise ValueError(f"{_view_name(v, i)}: image has shape {img.shape}, expected {hw + (3,)}")
+        rgb = img.reshape(-1, 3)[sel].astype(np.float64)
+    return pm.reshape(-1, 3)[sel], grp.reshape(-1)[sel], rgb, sel, hw, int((conf & valid).sum())
+
+
+def _fuse(xyz: np.ndarray, grp: np.ndarray, rgb: Optional[np.ndarray], inverse: np.ndarray) -> tuple:
+    """``(points (m, 3), colours (m, 3) uint8 or None, pixels per voxel (m,))``: each voxel's mean pixel, summed in
+    a canonical order of the pixel records (by voxel, then xyz, colour, group), so the view order does not matter."""
+    cols = [grp] + ([rgb[:, 2], rgb[:, 1], rgb[:, 0]] if rgb is not None else []) + \
+        [xyz[:, 2], xyz[:, 1], xyz[:, 0], inverse]
+    order = np.lexsort(cols)
+    inv_s = inverse[order]
+    starts = np.flatnonzero(np.r_[True, inv_s[1:] != inv_s[:-1]])
+    num_pixels = np.diff(np.r_[starts, len(inv_s)]).astype(np.int64)
+    points = np.add.reduceat(xyz[order], starts, axis=0) / num_pixels[:, None]
+    colors = None
+    if rgb is not None:
+        colors = np.clip(np.rint(np.add.reduceat(rgb[order], starts, axis=0) / num_pixels[:, None]), 0, 255)
+        colors = colors.astype(np.uint8)
+    return points, colors, num_pixels
+
+
 def lift_views(
     views: Sequence[View],
     voxel_size: Optional[float] = None,
@@ -168,61 +213,18 @@ def lift_views(
         missing = [_view_name(v, i) for i, v in enumerate(views) if v.image is None]
         raise ValueError(f"images are given for some views only; missing for {missing}")
 
-    xyz_l, rgb_l, grp_l, sel_l, shapes, conflicts_l = [], [], [], [], [], []
-    for i, v in enumerate(views):
-        pm = np.asarray(v.point_map, dtype=np.float64)
-        if pm.ndim != 3 or pm.shape[2] != 3:
-            raise ValueError(f"{_view_name(v, i)}: point map must have shape (H, W, 3), got {pm.shape}")
-        hw = pm.shape[:2]
-        valid = np.ones(hw, dtype=bool) if v.valid is None else _mask(v, "valid", hw, i)
-        bad = valid & ~np.isfinite(pm).all(axis=2)
-        if bad.any():
-            raise ValueError(
-                f"{_view_name(v, i)}: {int(bad.sum())} valid pixels have non-finite xyz "
-                f"(first at pixel {tuple(int(x) for x in np.argwhere(bad)[0])}); mark them invalid"
-            )
-        grp, conf = exclusive_groups(
-            _mask(v, "furniture", hw, i), _mask(v, "wall", hw, i), _mask(v, "opening", hw, i),
-            exclusivity, precedence,
-        )
-        conflicts_l.append(int((conf & valid).sum()))
-        sel = np.flatnonzero(valid.reshape(-1))
-        xyz_l.append(pm.reshape(-1, 3)[sel])
-        grp_l.append(grp.reshape(-1)[sel])
-        if v.image is not None:
-            img = np.asarray(v.image)
-            if img.shape != hw + (3,):
-                raise ValueError(f"{_view_name(v, i)}: image has shape {img.shape}, expected {hw + (3,)}")
-            rgb_l.append(img.reshape(-1, 3)[sel].astype(np.float64))
-        sel_l.append(sel)
-        shapes.append(hw)
-
-    xyz = np.concatenate(xyz_l, axis=0)
-    grp = np.concatenate(grp_l, axis=0)
-    rgb = np.concatenate(rgb_l, axis=0) if rgb_l else None
+    pixels = [_view_pixels(v, i, exclusivity, precedence) for i, v in enumerate(views)]
+    xyz = np.concatenate([px[0] for px in pixels], axis=0)
+    grp = np.concatenate([px[1] for px in pixels], axis=0)
+    rgb = np.concatenate([px[2] for px in pixels], axis=0) if pixels[0][2] is not None else None
     if xyz.shape[0] == 0:
         raise ValueError(f"lift_views: none of the {len(views)} views has a valid pixel")
     if rgb is not None and ((rgb < 0).any() or (rgb > 255).any() or not np.isfinite(rgb).all()):
         raise ValueError("view images must hold colours on the 0..255 scale")
 
-    vox = np.floor(xyz / vs).astype(np.int64)
-    voxels, inverse = unique_voxels(vox)
-    m = voxels.shape[0]
-
-    # canonical order of the pixel records: by voxel, then xyz, colour, group
-    cols = [grp] + ([rgb[:, 2], rgb[:, 1], rgb[:, 0]] if rgb is not None else []) + \
-        [xyz[:, 2], xyz[:, 1], xyz[:, 0], inverse]
-    order = np.lexsort(cols)
-    inv_s = inverse[order]
-    starts = np.flatnonzero(np.r_[True, inv_s[1:] != inv_s[:-1]])
-    num_pixels = np.diff(np.r_[starts, len(inv_s)]).astype(np.int64)
-    points = np.add.reduceat(xyz[order], starts, axis=0) / num_pixels[:, None]
-    colors = None
-    if rgb is not None:
-        colors = np.clip(np.rint(np.add.reduceat(rgb[order], starts, axis=0) / num_pixels[:, None]), 0, 255)
-        colors = colors.astype(np.uint8)
-
-    counts = np.bincount(inverse * 4 + grp, minlength=m * 4).reshape(m, 4)
+    voxels, inverse = unique_voxels(np.floor(xyz / vs).astype(np.int64))
+    points, colors, num_pixels = _fuse(xyz, grp, rgb, inverse)
+    counts = np.bincount(inverse * 4 + grp, minlength=voxels.shape[0] * 4).reshape(voxels.shape[0], 4)
     support = counts[:, 1:4].astype(np.int64)
     rank = precedence_rank(precedence)
     score = support * 4 + rank[None, 1:4]
@@ -230,11 +232,12 @@ def lift_views(
     groups[support.max(axis=1) < int(min_support)] = OTHER
 
     pixel_index, offset = [], 0
-    for sel, hw in zip(sel_l, shapes):
+    for _, _, _, sel, hw, _ in pixels:
         pi = np.full(hw[0] * hw[1], -1, dtype=np.int64)
         pi[sel] = inverse[offset:offset + len(sel)]
         offset += len(sel)
         pixel_index.append(pi.reshape(hw))
+    conflicts_l = [px[5] for px in pixels]
 
     return LiftResult(
         points=points, colors=colors, groups=groups, support=support, num_pixels=num_pixels,

@@ -111,6 +111,67 @@ def nonfinite_rows(points: np.ndarray) -> np.ndarray:
     return ~np.isfinite(np.asarray(points, dtype=np.float64)).all(axis=1)
 
 
+def _checked_colors(colors: Optional[np.ndarray], n: int, where: str) -> np.ndarray:
+    """(n, 3) float64 colours on 0..255 (black without colours, as SpatialLM), checked."""
+    if colors is None:
+        return np.zeros((n, 3), dtype=np.float64)
+    c = np.asarray(colors)
+    if c.dtype.kind not in "iuf":
+        raise ValueError(f"{where}: colours must be numbers on the 0..255 scale, got dtype {c.dtype}")
+    if c.shape != (n, 3):
+        raise ValueError(f"{where}: colours have shape {c.shape}, expected ({n}, 3) to match the points")
+    c = c.astype(np.float64)
+    bad = ~np.isfinite(c).all(axis=1) | (c < 0).any(axis=1) | (c > 255).any(axis=1)
+    if bad.any():
+        raise ValueError(
+            f"{where}: {int(bad.sum())} of {n} colours are outside 0..255 or not finite "
+            f"(first at row {int(np.flatnonzero(bad)[0])}); colours must be on the 0..255 scale"
+        )
+    return c
+
+
+def _point_groups(groups: Optional[np.ndarray], codes: Optional[np.ndarray], n: int, where: str) -> tuple:
+    """``((n,) int64 group ids, (n,) float64 code intensity)`` from groups, codes or neither (all black)."""
+    if codes is not None:
+        k = np.asarray(codes)
+        if k.dtype.kind not in "iuf":
+            raise ValueError(f"{where}: codes must be numbers, got dtype {k.dtype}")
+        k = k.astype(np.float64)
+        if k.shape != (n, 3):
+            raise ValueError(f"{where}: codes have shape {k.shape}, expected ({n}, 3) to match the points")
+        validate_codes(k, where=f"{where} codes")
+        g = codes_to_groups(k)
+        return g, np.where(g > 0, k.max(axis=1), 1.0)
+    if groups is not None:
+        g = np.asarray(groups)
+        if g.dtype.kind not in "iuf":
+            raise ValueError(f"{where}: group ids must be integers 0..3, got dtype {g.dtype}")
+        if g.shape != (n,):
+            raise ValueError(f"{where}: {g.shape[0] if g.ndim else 'scalar'} group labels for {n} points; "
+                             f"expected shape ({n},)")
+        groups_to_codes(g)  # validates ids 0..3
+        return g.astype(np.int64), np.ones(n, dtype=np.float64)
+    return np.zeros(n, dtype=np.int64), np.ones(n, dtype=np.float64)
+
+
+def _grid_sample(coord: np.ndarray, grid_size: float, num_bins: int, sample_rng: Optional[np.random.Generator]):
+    """SpatialLM's ``GridSample``: ``(grid (n, 3), kept point per voxel (m,), voxel of each point (n,), m)``; test
+    mode keeps the middle point of each voxel, train mode (``sample_rng``) a random one."""
+    grid = np.floor(coord / np.array(grid_size)).astype(np.int64)
+    grid -= grid.min(axis=0)
+    grid = np.clip(grid, 0, num_bins - 1)
+    key = fnv_hash(grid)
+    idx_sort = np.argsort(key)
+    _, inv_sorted, count = np.unique(key[idx_sort], return_inverse=True, return_counts=True)
+    inv_sorted = inv_sorted.reshape(-1)
+    start = np.cumsum(np.insert(count, 0, 0)[:-1])
+    pick = (count.max() // 2) if sample_rng is None else sample_rng.integers(0, count.max(), count.size)
+    kept_local = idx_sort[start + pick % count]
+    inverse_local = np.empty(len(idx_sort), dtype=np.int64)
+    inverse_local[idx_sort] = inv_sorted
+    return grid, kept_local, inverse_local, len(count)
+
+
 def preprocess_point_cloud(
     points: np.ndarray,
     colors: Optional[np.ndarray] = None,
@@ -158,46 +219,8 @@ def preprocess_point_cloud(
     grid_size_for(num_bins)
     if groups is not None and codes is not None:
         raise ValueError("give groups or codes, not both")
-
-    if colors is None:
-        c = np.zeros((n, 3), dtype=np.float64)
-    else:
-        c = np.asarray(colors)
-        if c.dtype.kind not in "iuf":
-            raise ValueError(f"{where}: colours must be numbers on the 0..255 scale, got dtype {c.dtype}")
-        if c.shape != (n, 3):
-            raise ValueError(f"{where}: colours have shape {c.shape}, expected ({n}, 3) to match the points")
-        c = c.astype(np.float64)
-        bad = ~np.isfinite(c).all(axis=1) | (c < 0).any(axis=1) | (c > 255).any(axis=1)
-        if bad.any():
-            raise ValueError(
-                f"{where}: {int(bad.sum())} of {n} colours are outside 0..255 or not finite "
-                f"(first at row {int(np.flatnonzero(bad)[0])}); colours must be on the 0..255 scale"
-            )
-
-    if codes is not None:
-        k = np.asarray(codes)
-        if k.dtype.kind not in "iuf":
-            raise ValueError(f"{where}: codes must be numbers, got dtype {k.dtype}")
-        k = k.astype(np.float64)
-        if k.shape != (n, 3):
-            raise ValueError(f"{where}: codes have shape {k.shape}, expected ({n}, 3) to match the points")
-        validate_codes(k, where=f"{where} codes")
-        g = codes_to_groups(k)
-        point_intensity = np.where(g > 0, k.max(axis=1), 1.0)
-    elif groups is not None:
-        g = np.asarray(groups)
-        if g.dtype.kind not in "iuf":
-            raise ValueError(f"{where}: group ids must be integers 0..3, got dtype {g.dtype}")
-        if g.shape != (n,):
-            raise ValueError(f"{where}: {g.shape[0] if g.ndim else 'scalar'} group labels for {n} points; "
-                             f"expected shape ({n},)")
-        groups_to_codes(g)  # validates ids 0..3
-        g = g.astype(np.int64)
-        point_intensity = np.ones(n, dtype=np.float64)
-    else:
-        g = np.zeros(n, dtype=np.int64)
-        point_intensity = np.ones(n, dtype=np.float64)
+    c = _checked_colors(colors, n, where)
+    g, point_intensity = _point_groups(groups, codes, n, where)
 
     bad = nonfinite_rows(p)
     num_dropped = int(bad.sum())
@@ -214,26 +237,12 @@ def preprocess_point_cloud(
         rows = rows[keep]
         p, c, g, point_intensity = p[keep], c[keep], g[keep], point_intensity[keep]
 
-    # 1. positive shift
+    # 1. positive shift; 2. colours to [-1, 1]; 3. grid sampling
     offset = p.min(axis=0)
     coord = p - offset
-    # 2. colours to [-1, 1]
     rgb = c / 127.5 - 1.0
-    # 3. grid sampling (test mode)
     grid_size = grid_size_for(num_bins)
-    grid = np.floor(coord / np.array(grid_size)).astype(np.int64)
-    grid -= grid.min(axis=0)
-    grid = np.clip(grid, 0, int(num_bins) - 1)
-    key = fnv_hash(grid)
-    idx_sort = np.argsort(key)
-    _, inv_sorted, count = np.unique(key[idx_sort], return_inverse=True, return_counts=True)
-    inv_sorted = inv_sorted.reshape(-1)
-    start = np.cumsum(np.insert(count, 0, 0)[:-1])
-    pick = (count.max() // 2) if sample_rng is None else sample_rng.integers(0, count.max(), count.size)
-    kept_local = idx_sort[start + pick % count]
-    inverse_local = np.empty(len(idx_sort), dtype=np.int64)
-    inverse_local[idx_sort] = inv_sorted
-    m = len(count)
+    grid, kept_local, inverse_local, m = _grid_sample(coord, grid_size, int(num_bins), sample_rng)
 
     vgroups, counts = voxel_groups(inverse_local, g, m, rule=rule, precedence=precedence, kept_index=kept_local)
     if rule == "kept":

@@ -41,44 +41,60 @@ def label_violations(points: np.ndarray, groups: np.ndarray, instances: np.ndarr
 
     Args:
         points: (N, 3) metres; groups, instances: (N,) ints.
-    
-    Long on purpose (over 80 lines): one check per label kind, each a few lines, read top to bottom.
     """
     pts = np.asarray(points, dtype=np.float64)
     g = np.asarray(groups).astype(np.int64)
     inst = np.asarray(instances).astype(np.int64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(g) != len(pts) or len(inst) != len(pts):
         raise ValueError(f"expected points (N, 3), groups (N,), instances (N,); got {pts.shape}, {g.shape}, {inst.shape}")
-    walls, doors, windows, boxes = layout.walls, layout.doors, layout.windows, layout.bboxes
-    nw, nd, nwin = len(walls), len(doors), len(windows)
-    openings = list(doors) + list(windows)
-    n_inst = nw + len(openings) + len(boxes)
+    openings = list(layout.doors) + list(layout.windows)
+    frames = [_wall_frame(w) for w in layout.walls]
+    out = {"group_instance": _group_instance(g, inst, layout)}
+    out["furniture_outside_box"] = _furniture_outside(pts, inst, layout, len(layout.walls) + len(openings), tol)
+    out["opening_outside_rect"], holes = _openings_outside(pts, inst, layout, openings, frames, tol)
+    out["wall_outside_wall"], out["wall_in_hole"] = _walls_outside(pts, inst, layout, frames, holes, tol)
+    out["other_in_box"], out["other_in_opening"] = _other_inside(pts[g == OTHER], layout, frames, holes, tol)
+    return out
+
+
+def _box_local(pts: np.ndarray, b) -> tuple:
+    """Points in a z-rotated box's frame: ``(lx, ly, dz)``."""
+    c, s = np.cos(b.angle_z), np.sin(b.angle_z)
+    d = pts - np.array([b.position_x, b.position_y, b.position_z])
+    return c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]
+
+
+def _group_instance(g: np.ndarray, inst: np.ndarray, layout: Layout) -> int:
+    """Points whose instance kind does not match the group, or whose instance id is out of range."""
+    nw, no = len(layout.walls), len(layout.doors) + len(layout.windows)
+    n_inst = nw + no + len(layout.bboxes)
     kind = np.full(n_inst + 1, -1, dtype=np.int64)  # last slot: "no instance"
     kind[:nw] = WALL
-    kind[nw:nw + nd + nwin] = OPENING
-    kind[nw + nd + nwin:n_inst] = FURNITURE
+    kind[nw:nw + no] = OPENING
+    kind[nw + no:n_inst] = FURNITURE
     kind[n_inst] = OTHER
     bad_range = (inst < -1) | (inst >= n_inst)
     safe = np.where((inst < 0) | bad_range, n_inst, inst)
-    out = {"group_instance": int(np.sum(bad_range | (kind[safe] != g)))}
+    return int(np.sum(bad_range | (kind[safe] != g)))
 
-    wall_index = {w.id: i for i, w in enumerate(walls)}
-    frames = [_wall_frame(w) for w in walls]
 
-    # furniture in its box
+def _furniture_outside(pts: np.ndarray, inst: np.ndarray, layout: Layout, first_box: int, tol: float) -> int:
     bad = 0
-    for k, b in enumerate(boxes):
-        m = inst == nw + len(openings) + k
+    for k, b in enumerate(layout.bboxes):
+        m = inst == first_box + k
         if not m.any():
             continue
-        c, s = np.cos(b.angle_z), np.sin(b.angle_z)
-        d = pts[m] - np.array([b.position_x, b.position_y, b.position_z])
-        lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+        lx, ly, dz = _box_local(pts[m], b)
         half = np.array([b.scale_x, b.scale_y, b.scale_z]) / 2 + tol
-        bad += int(np.sum((np.abs(lx) > half[0]) | (np.abs(ly) > half[1]) | (np.abs(d[:, 2]) > half[2])))
-    out["furniture_outside_box"] = bad
+        bad += int(np.sum((np.abs(lx) > half[0]) | (np.abs(ly) > half[1]) | (np.abs(dz) > half[2])))
+    return bad
 
-    # openings in their rectangle; collect holes per wall
+
+def _openings_outside(pts: np.ndarray, inst: np.ndarray, layout: Layout, openings: list, frames: list,
+                      tol: float) -> tuple:
+    """``(opening points outside their rectangle, {wall index: [(s0, width, z centre, height)]} holes)``."""
+    walls, nw = layout.walls, len(layout.walls)
+    wall_index = {w.id: i for i, w in enumerate(walls)}
     bad = 0
     holes: dict[int, list] = {}
     for j, o in enumerate(openings):
@@ -93,11 +109,13 @@ def label_violations(points: np.ndarray, groups: np.ndarray, instances: np.ndarr
         t2 = walls[wi].thickness / 2
         bad += int(np.sum((np.abs(u - s0) > o.width / 2 + tol) | (np.abs(pts[m, 2] - o.position_z) > o.height / 2 + tol)
                           | (np.abs(n) > t2 + tol)))
-    out["opening_outside_rect"] = bad
+    return bad, holes
 
-    # walls in their slab, not in their holes
+
+def _walls_outside(pts: np.ndarray, inst: np.ndarray, layout: Layout, frames: list, holes: dict, tol: float) -> tuple:
+    """``(wall points outside their slab, wall points inside one of their wall's holes)``."""
     bad_slab = bad_hole = 0
-    for i, w in enumerate(walls):
+    for i, w in enumerate(layout.walls):
         m = inst == i
         if not m.any():
             continue
@@ -110,26 +128,21 @@ def label_violations(points: np.ndarray, groups: np.ndarray, instances: np.ndarr
         for s0, width, zc, h in holes.get(i, []):
             bad_hole += int(np.sum((np.abs(u - s0) < width / 2 - tol) & (np.abs(z - zc) < h / 2 - tol)
                                    & (np.abs(n) < t2 + tol)))
-    out["wall_outside_wall"] = bad_slab
-    out["wall_in_hole"] = bad_hole
+    return bad_slab, bad_hole
 
-    # "other" points not strictly inside a box or a hole
-    other = np.flatnonzero(g == OTHER)
-    po = pts[other]
-    in_box = np.zeros(len(other), dtype=bool)
-    for b in boxes:
-        c, s = np.cos(b.angle_z), np.sin(b.angle_z)
-        d = po - np.array([b.position_x, b.position_y, b.position_z])
-        lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+
+def _other_inside(po: np.ndarray, layout: Layout, frames: list, holes: dict, tol: float) -> tuple:
+    """``(other points strictly inside a box, other points strictly inside a hole)``."""
+    in_box = np.zeros(len(po), dtype=bool)
+    for b in layout.bboxes:
+        lx, ly, dz = _box_local(po, b)
         half = np.array([b.scale_x, b.scale_y, b.scale_z]) / 2 - tol
-        in_box |= (np.abs(lx) < half[0]) & (np.abs(ly) < half[1]) & (np.abs(d[:, 2]) < half[2])
-    out["other_in_box"] = int(in_box.sum())
-    in_hole = np.zeros(len(other), dtype=bool)
+        in_box |= (np.abs(lx) < half[0]) & (np.abs(ly) < half[1]) & (np.abs(dz) < half[2])
+    in_hole = np.zeros(len(po), dtype=bool)
     for wi, hs in holes.items():
         a, dvec, nvec, _ = frames[wi]
         u, n = _local(po[:, :2], a, dvec, nvec)
-        t2 = walls[wi].thickness / 2
+        t2 = layout.walls[wi].thickness / 2
         for s0, width, zc, h in hs:
             in_hole |= (np.abs(u - s0) < width / 2 - tol) & (np.abs(po[:, 2] - zc) < h / 2 - tol) & (np.abs(n) < t2 - tol)
-    out["other_in_opening"] = int(in_hole.sum())
-    return out
+    return int(in_box.sum()), int(in_hole.sum())
