@@ -219,14 +219,7 @@ def colorize(
         box_margin: oracle: metres added to each box's half-extents (see :mod:`.oracle`).
         floor_band: oracle: points this close (m) to the floor level are other (0: off).
     """
-    sources = [x is not None for x in (layout, labels, label_property)]
-    if sum(sources) != 1:
-        raise ValueError("give exactly one semantic source: --layout, --labels or --label_property")
-    if layout is not None and label_map is not None:
-        raise ValueError("--label_map applies to --labels / --label_property, not to --layout")
-    inputs = {"--pcd": pcd, "--layout": layout, "--labels": labels,
-              "--label_map": label_map if isinstance(label_map, str) and label_map != "groups" else None}
-    check_outputs(inputs, {"--out": out, "--png": png, "--groups_out": groups_out})
+    _check_arguments(pcd, out, layout, labels, label_property, label_map, png, groups_out)
     prec = parse_precedence(precedence)
     pts, colors, labs, n, n_bad = _read(pcd, label_property, labels, drop_nonfinite)
 
@@ -244,16 +237,8 @@ def colorize(
 
     pre = preprocess_point_cloud(pts, colors, groups=groups, num_bins=num_bins, rule=voxel_rule,
                                  precedence=prec, where=pcd)
-    write_atomically(out, lambda t: write_point_cloud(t, pts, groups=groups))
-    if groups_out:
-        buf = io.BytesIO()
-        np.save(buf, groups.astype(np.int64))
-        atomic_write_bytes(groups_out, buf.getvalue())
-    if png:
-        from .preview import render_preprocessed
-
-        write_atomically(png, lambda t: render_preprocessed(
-            t, pre, title=f"{Path(pcd).name}: RGBB input at num_bins={num_bins} (input frame)", layout=lay))
+    _write_outputs(out, groups_out, png, pts, groups, pre,
+                   f"{Path(pcd).name}: RGBB input at num_bins={num_bins} (input frame)", lay)
     return ColorizeReport(
         num_points=n,
         num_written=int(pts.shape[0]),
@@ -265,6 +250,32 @@ def colorize(
         png=png,
         warnings=notes,
     )
+
+
+def _check_arguments(pcd, out, layout, labels, label_property, label_map, png, groups_out) -> None:
+    """Exactly one semantic source, ``--label_map`` only with labels, no output that is an input."""
+    sources = [x is not None for x in (layout, labels, label_property)]
+    if sum(sources) != 1:
+        raise ValueError("give exactly one semantic source: --layout, --labels or --label_property")
+    if layout is not None and label_map is not None:
+        raise ValueError("--label_map applies to --labels / --label_property, not to --layout")
+    inputs = {"--pcd": pcd, "--layout": layout, "--labels": labels,
+              "--label_map": label_map if isinstance(label_map, str) and label_map != "groups" else None}
+    check_outputs(inputs, {"--out": out, "--png": png, "--groups_out": groups_out})
+
+
+def _write_outputs(out: str, groups_out: Optional[str], png: Optional[str], pts: np.ndarray, groups: np.ndarray,
+                   pre, title: str, lay: Optional[Layout]) -> None:
+    """The coloured PLY, the optional groups ``.npy`` and the optional preview PNG, each written atomically."""
+    write_atomically(out, lambda t: write_point_cloud(t, pts, groups=groups))
+    if groups_out:
+        buf = io.BytesIO()
+        np.save(buf, groups.astype(np.int64))
+        atomic_write_bytes(groups_out, buf.getvalue())
+    if png:
+        from .preview import render_preprocessed
+
+        write_atomically(png, lambda t: render_preprocessed(t, pre, title=title, layout=lay))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -308,46 +308,56 @@ def read_point_cloud(
         nonfinite = "drop" if drop_nonfinite else "error"
     if nonfinite not in ("keep", "error", "drop"):
         raise ValueError(f"nonfinite must be 'keep', 'error' or 'drop', got {nonfinite!r}")
-    bad = ~np.isfinite(pts).all(axis=1)
-    num_nonfinite = int(bad.sum())
-    keep = None
-    if num_nonfinite and nonfinite == "error":
-        raise NonFinitePointsError(str(path), num_nonfinite, len(pts), int(np.flatnonzero(bad)[0]))
-    if num_nonfinite and nonfinite == "drop":
-        if bad.all():
-            raise ValueError(f"{path}: all {len(pts)} points have NaN/inf coordinates")
-        warnings.warn(f"{path}: dropped {num_nonfinite} of {len(pts)} points with NaN/inf coordinates", UserWarning,
-                      stacklevel=2)
-        keep = ~bad
-        pts = pts[keep]
+    n_read = len(pts)
+    pts, keep, num_nonfinite = _apply_nonfinite(pts, path, nonfinite)
     colors = None
     if "colors" in props:
         raw = pc.point["colors"].numpy()
         colors = colors_to_uint8(raw if keep is None else raw[keep], where=path)
     labels = None
     if label_property is not None:
-        if label_property not in props:
-            raise ValueError(
-                f"{path}: no per-point property {label_property!r}; the file has {list(props)}"
-            )
-        lab = pc.point[label_property].numpy()
-        if lab.ndim == 2 and lab.shape[1] == 1:
-            lab = lab[:, 0]
-        if keep is not None and lab.ndim == 1:
-            lab = lab[keep]
-        if lab.ndim != 1:
-            raise ValueError(f"{path}: property {label_property!r} has shape {lab.shape}, expected one value per point")
-        if np.issubdtype(lab.dtype, np.floating):
-            if np.isfinite(lab).all() and not np.mod(lab, 1).any():
-                lab = lab.astype(np.int64)
-            else:
-                raise ValueError(f"{path}: property {label_property!r} holds non-integer values")
-        labels = lab
+        labels = _property_labels(pc, props, label_property, keep, path)
     elif labels_path is not None:
-        labels = load_labels(labels_path, len(bad))
+        labels = load_labels(labels_path, n_read)
         if keep is not None:
             labels = labels[keep]
     return CloudData(points=pts, colors=colors, labels=labels, properties=props, path=path, num_nonfinite=num_nonfinite)
+
+
+def _apply_nonfinite(pts: np.ndarray, path: str, nonfinite: str) -> tuple:
+    """``(points, kept-row mask or None, count of NaN / inf rows)`` under the ``nonfinite`` policy."""
+    bad = ~np.isfinite(pts).all(axis=1)
+    num_nonfinite = int(bad.sum())
+    if num_nonfinite and nonfinite == "error":
+        raise NonFinitePointsError(str(path), num_nonfinite, len(pts), int(np.flatnonzero(bad)[0]))
+    if num_nonfinite and nonfinite == "drop":
+        if bad.all():
+            raise ValueError(f"{path}: all {len(pts)} points have NaN/inf coordinates")
+        warnings.warn(f"{path}: dropped {num_nonfinite} of {len(pts)} points with NaN/inf coordinates", UserWarning,
+                      stacklevel=3)
+        return pts[~bad], ~bad, num_nonfinite
+    return pts, None, num_nonfinite
+
+
+def _property_labels(pc, props: tuple, label_property: str, keep: Optional[np.ndarray], path: str) -> np.ndarray:
+    """(N,) labels from a per-point PLY property (integral floats become int64)."""
+    if label_property not in props:
+        raise ValueError(
+            f"{path}: no per-point property {label_property!r}; the file has {list(props)}"
+        )
+    lab = pc.point[label_property].numpy()
+    if lab.ndim == 2 and lab.shape[1] == 1:
+        lab = lab[:, 0]
+    if keep is not None and lab.ndim == 1:
+        lab = lab[keep]
+    if lab.ndim != 1:
+        raise ValueError(f"{path}: property {label_property!r} has shape {lab.shape}, expected one value per point")
+    if np.issubdtype(lab.dtype, np.floating):
+        if np.isfinite(lab).all() and not np.mod(lab, 1).any():
+            lab = lab.astype(np.int64)
+        else:
+            raise ValueError(f"{path}: property {label_property!r} holds non-integer values")
+    return lab
 
 
 def write_point_cloud(

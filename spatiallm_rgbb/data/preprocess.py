@@ -111,6 +111,17 @@ def nonfinite_rows(points: np.ndarray) -> np.ndarray:
     return ~np.isfinite(np.asarray(points, dtype=np.float64)).all(axis=1)
 
 
+def _check_options(rule: str, intensity: float, num_bins: int, both_groups_and_codes: bool) -> None:
+    if rule not in VOXEL_RULES:
+        raise ValueError(f"voxel rule must be one of {VOXEL_RULES}, got {rule!r}")
+    if isinstance(intensity, bool) or not isinstance(intensity, (int, float, np.integer, np.floating)) \
+            or not 0.0 < float(intensity) <= 1.0:
+        raise ValueError(f"intensity must be a number in (0, 1], got {intensity!r}")
+    grid_size_for(num_bins)
+    if both_groups_and_codes:
+        raise ValueError("give groups or codes, not both")
+
+
 def _checked_colors(colors: Optional[np.ndarray], n: int, where: str) -> np.ndarray:
     """(n, 3) float64 colours on 0..255 (black without colours, as SpatialLM), checked."""
     if colors is None:
@@ -152,6 +163,38 @@ def _point_groups(groups: Optional[np.ndarray], codes: Optional[np.ndarray], n: 
         groups_to_codes(g)  # validates ids 0..3
         return g.astype(np.int64), np.ones(n, dtype=np.float64)
     return np.zeros(n, dtype=np.int64), np.ones(n, dtype=np.float64)
+
+
+def _finite_rows(p: np.ndarray, drop_nonfinite: bool, where: str) -> np.ndarray:
+    """Indices of the rows with finite coordinates (all of them, or an error naming the first bad row unless
+    ``drop_nonfinite``)."""
+    n = p.shape[0]
+    bad = nonfinite_rows(p)
+    num_bad = int(bad.sum())
+    if not num_bad:
+        return np.arange(n)
+    if not drop_nonfinite:
+        raise ValueError(
+            f"{where}: {num_bad} of {n} points have non-finite coordinates (first at row "
+            f"{int(np.flatnonzero(bad)[0])}); clean them or pass drop_nonfinite=True to drop and count them"
+        )
+    if bad.all():
+        raise ValueError(f"{where}: all {n} points have non-finite coordinates")
+    return np.flatnonzero(~bad)
+
+
+def _voxel_codes(vgroups: np.ndarray, counts: np.ndarray, inverse: np.ndarray, kept: np.ndarray, g: np.ndarray,
+                 point_intensity: np.ndarray, rule: str) -> np.ndarray:
+    """(m, 3) code of each voxel: its group at the intensity of the kept point (``rule="kept"``) or the mean
+    intensity of the points of the winning group."""
+    m = len(vgroups)
+    if rule == "kept":
+        vint = point_intensity[kept]
+    else:
+        sums = np.bincount(inverse * 4 + g, weights=point_intensity, minlength=m * 4).reshape(m, 4)
+        won = counts[np.arange(m), vgroups]
+        vint = np.where(won > 0, sums[np.arange(m), vgroups] / np.maximum(won, 1), 1.0)
+    return groups_to_codes(vgroups).astype(np.float64) * vint[:, None]
 
 
 def _grid_sample(coord: np.ndarray, grid_size: float, num_bins: int, sample_rng: Optional[np.random.Generator]):
@@ -211,31 +254,14 @@ def preprocess_point_cloud(
     """
     p = _check_points(points, where)
     n = p.shape[0]
-    if rule not in VOXEL_RULES:
-        raise ValueError(f"voxel rule must be one of {VOXEL_RULES}, got {rule!r}")
-    if isinstance(intensity, bool) or not isinstance(intensity, (int, float, np.integer, np.floating)) \
-            or not 0.0 < float(intensity) <= 1.0:
-        raise ValueError(f"intensity must be a number in (0, 1], got {intensity!r}")
-    grid_size_for(num_bins)
-    if groups is not None and codes is not None:
-        raise ValueError("give groups or codes, not both")
+    _check_options(rule, intensity, num_bins, groups is not None and codes is not None)
     c = _checked_colors(colors, n, where)
     g, point_intensity = _point_groups(groups, codes, n, where)
 
-    bad = nonfinite_rows(p)
-    num_dropped = int(bad.sum())
-    rows = np.arange(n)
+    rows = _finite_rows(p, drop_nonfinite, where)
+    num_dropped = n - len(rows)
     if num_dropped:
-        if not drop_nonfinite:
-            raise ValueError(
-                f"{where}: {num_dropped} of {n} points have non-finite coordinates (first at row "
-                f"{int(np.flatnonzero(bad)[0])}); clean them or pass drop_nonfinite=True to drop and count them"
-            )
-        keep = ~bad
-        if not keep.any():
-            raise ValueError(f"{where}: all {n} points have non-finite coordinates")
-        rows = rows[keep]
-        p, c, g, point_intensity = p[keep], c[keep], g[keep], point_intensity[keep]
+        p, c, g, point_intensity = p[rows], c[rows], g[rows], point_intensity[rows]
 
     # 1. positive shift; 2. colours to [-1, 1]; 3. grid sampling
     offset = p.min(axis=0)
@@ -245,13 +271,7 @@ def preprocess_point_cloud(
     grid, kept_local, inverse_local, m = _grid_sample(coord, grid_size, int(num_bins), sample_rng)
 
     vgroups, counts = voxel_groups(inverse_local, g, m, rule=rule, precedence=precedence, kept_index=kept_local)
-    if rule == "kept":
-        vint = point_intensity[kept_local]
-    else:
-        sums = np.bincount(inverse_local * 4 + g, weights=point_intensity, minlength=m * 4).reshape(m, 4)
-        won = counts[np.arange(m), vgroups]
-        vint = np.where(won > 0, sums[np.arange(m), vgroups] / np.maximum(won, 1), 1.0)
-    vcodes = groups_to_codes(vgroups).astype(np.float64) * (vint * float(intensity))[:, None]
+    vcodes = _voxel_codes(vgroups, counts, inverse_local, kept_local, g, point_intensity, rule) * float(intensity)
 
     host = np.concatenate([grid[kept_local].astype(np.float64), coord[kept_local], rgb[kept_local]], axis=1)
     rows_out = append_codes(host.astype(dtype), vcodes.astype(dtype))

@@ -74,24 +74,12 @@ def render_preview(
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from matplotlib.patches import Patch
 
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] == 0:
         raise ValueError(f"points must have shape (N, 3) with N > 0, got {p.shape}")
-    if (groups is None) == (codes is None):
-        raise ValueError("give exactly one of groups or codes")
-    if codes is None:
-        g = np.asarray(groups)
-        if g.shape != (p.shape[0],):
-            raise ValueError(f"{g.shape[0] if g.ndim else 0} groups for {p.shape[0]} points")
-        codes = groups_to_codes(g)
-    codes = np.asarray(codes, dtype=np.float64)
-    if codes.shape != p.shape:
-        raise ValueError(f"codes have shape {codes.shape}, expected {p.shape}")
-    validate_codes(codes)
+    codes = _preview_codes(p, groups, codes)
     g = codes_to_groups(codes)
-    counts = np.bincount(g, minlength=4)
 
     sel = _subsample(p.shape[0], int(max_points), seed)
     ps, gs, cs = p[sel], g[sel], point_colors(codes[sel])
@@ -103,27 +91,62 @@ def render_preview(
     fig = Figure(figsize=figsize, dpi=dpi)
     FigureCanvasAgg(fig)
     ax1 = fig.add_subplot(1, 2, 1)
-    for idx, s in layers:
-        idx = idx[np.argsort(ps[idx, 2], kind="stable")]
-        ax1.scatter(ps[idx, 0], ps[idx, 1], c=cs[idx], s=s, marker="o", linewidths=0)
-    ax1.set_aspect("equal", adjustable="datalim")
-    ax1.set_xlabel("x (m)")
-    ax1.set_ylabel("y (m)")
-    ax1.set_title("top view")
-
+    _top_view(ax1, ps, cs, layers)
     ax2 = fig.add_subplot(1, 2, 2, projection="3d")
-    for idx, s in layers:
-        ax2.scatter(ps[idx, 0], ps[idx, 1], ps[idx, 2], c=cs[idx], s=s, marker="o", linewidths=0,
-                    depthshade=False)
-    ext = np.maximum(p.max(axis=0) - p.min(axis=0), 1e-3)
-    ax2.set_box_aspect(tuple(ext))
-    ax2.view_init(elev=elev, azim=azim)
-    ax2.set_xlabel("x (m)")
-    ax2.set_ylabel("y (m)")
-    ax2.set_zlabel("z (m)", labelpad=2)
-    ax2.set_title("oblique view")
+    _oblique_view(ax2, ps, cs, layers, np.maximum(p.max(axis=0) - p.min(axis=0), 1e-3), elev, azim)
     if layout is not None:
         draw_layout(ax1, ax2, layout)
+    _group_legend(fig, np.bincount(g, minlength=4))
+    if title:
+        fig.suptitle(title)
+    fig.subplots_adjust(left=0.06, right=0.94, top=0.90, bottom=0.14, wspace=0.15)
+    d = os.path.dirname(os.path.abspath(str(path)))
+    os.makedirs(d, exist_ok=True)
+    fig.savefig(str(path), dpi=dpi, facecolor="white")
+    return str(path)
+
+
+def _preview_codes(p: np.ndarray, groups: Optional[np.ndarray], codes: Optional[np.ndarray]) -> np.ndarray:
+    """(N, 3) validated codes from exactly one of ``groups`` / ``codes``."""
+    if (groups is None) == (codes is None):
+        raise ValueError("give exactly one of groups or codes")
+    if codes is None:
+        g = np.asarray(groups)
+        if g.shape != (p.shape[0],):
+            raise ValueError(f"{g.shape[0] if g.ndim else 0} groups for {p.shape[0]} points")
+        codes = groups_to_codes(g)
+    codes = np.asarray(codes, dtype=np.float64)
+    if codes.shape != p.shape:
+        raise ValueError(f"codes have shape {codes.shape}, expected {p.shape}")
+    validate_codes(codes)
+    return codes
+
+
+def _top_view(ax, ps: np.ndarray, cs: np.ndarray, layers: list) -> None:
+    for idx, s in layers:
+        idx = idx[np.argsort(ps[idx, 2], kind="stable")]
+        ax.scatter(ps[idx, 0], ps[idx, 1], c=cs[idx], s=s, marker="o", linewidths=0)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("top view")
+
+
+def _oblique_view(ax, ps: np.ndarray, cs: np.ndarray, layers: list, extent: np.ndarray, elev: float,
+                  azim: float) -> None:
+    for idx, s in layers:
+        ax.scatter(ps[idx, 0], ps[idx, 1], ps[idx, 2], c=cs[idx], s=s, marker="o", linewidths=0, depthshade=False)
+    ax.set_box_aspect(tuple(extent))
+    ax.view_init(elev=elev, azim=azim)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)", labelpad=2)
+    ax.set_title("oblique view")
+
+
+def _group_legend(fig, counts: np.ndarray) -> None:
+    """One swatch per group with its point count and share, below the views."""
+    from matplotlib.patches import Patch
 
     swatches = [OTHER_GREY, (1, 0, 0), (0, 1, 0), (0, 0, 1)]
     n = max(int(counts.sum()), 1)
@@ -132,13 +155,6 @@ def render_preview(
         for k in (1, 2, 3, 0)
     ]
     fig.legend(handles=handles, loc="lower center", ncol=4, frameon=False)
-    if title:
-        fig.suptitle(title)
-    fig.subplots_adjust(left=0.06, right=0.94, top=0.90, bottom=0.14, wspace=0.15)
-    d = os.path.dirname(os.path.abspath(str(path)))
-    os.makedirs(d, exist_ok=True)
-    fig.savefig(str(path), dpi=dpi, facecolor="white")
-    return str(path)
 
 
 def _opening_quad(o, wall) -> Optional[np.ndarray]:

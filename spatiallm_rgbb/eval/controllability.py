@@ -93,14 +93,8 @@ def evaluate_controllability(
     ``FileNotFoundError`` / ``NotADirectoryError`` naming a folder argument that is not a folder or a
     missing target / ground-truth file; ``ValueError`` for a target file without exactly one box.
     """
-    iou_threshold = check_threshold(iou_threshold, "iou_threshold")
-    intensities = [_finite(s, "intensities entry") for s in intensities]
-    if not intensities:
-        raise ValueError("intensities must list at least one value")
-    reference = _finite(reference, "reference")
-    minimum_scale = _finite(minimum_scale, "minimum_scale")
-    if minimum_scale < 0:
-        raise ValueError(f"minimum_scale must be >= 0, got {minimum_scale!r}")
+    iou_threshold, intensities, reference, minimum_scale = _check_numbers(iou_threshold, intensities, reference,
+                                                                          minimum_scale)
     folders = _prediction_folders(pred_dirs, target_dir, gt_dir, intensities)
     class_map = read_label_mapping(label_mapping, label_from, label_to) if label_mapping else None
     scene_ids = _scene_ids(scene_ids, target_dir, gt_dir, folders)
@@ -130,6 +124,19 @@ def evaluate_controllability(
             "minimum_scale": minimum_scale,
         },
     }
+
+
+def _check_numbers(iou_threshold, intensities, reference, minimum_scale) -> tuple:
+    """The numeric arguments, checked: IoU in (0, 1], finite intensities (at least one), reference and scale."""
+    iou_threshold = check_threshold(iou_threshold, "iou_threshold")
+    intensities = [_finite(s, "intensities entry") for s in intensities]
+    if not intensities:
+        raise ValueError("intensities must list at least one value")
+    reference = _finite(reference, "reference")
+    minimum_scale = _finite(minimum_scale, "minimum_scale")
+    if minimum_scale < 0:
+        raise ValueError(f"minimum_scale must be >= 0, got {minimum_scale!r}")
+    return iou_threshold, intensities, reference, minimum_scale
 
 
 def _prediction_folders(pred_dirs: Union[str, Mapping[float, str]], target_dir: str, gt_dir: Optional[str],

@@ -175,40 +175,17 @@ class SpatialLMLikeForCausalLM(Qwen2ForCausalLM):
 
         spans = None
         uses_points = point_clouds is not None and (input_ids.shape[1] != 1 or self.training)
-        if uses_points:
-            if attention_mask is None:  # transformers 5's generate drops an all-ones mask
-                attention_mask = torch.ones(input_ids.shape, dtype=torch.long, device=input_ids.device)
-            if point_clouds.shape[0] != input_ids.shape[0]:
-                raise ValueError(
-                    f"point_clouds holds {point_clouds.shape[0]} scenes for a batch of {input_ids.shape[0]} prompts"
-                )
-            features = [
-                self.forward_point_cloud(point_clouds[i], inputs_embeds.device, inputs_embeds.dtype)
-                for i in range(point_clouds.shape[0])
-            ]
-            inputs_embeds, attention_mask, spans = self._insert_point_tokens(
-                input_ids, inputs_embeds, attention_mask, features
-            )
+        if uses_points:  # the prefill (or a training forward): point tokens replace the point pad
+            inputs_embeds, attention_mask, spans = self._embed_points(input_ids, inputs_embeds, attention_mask,
+                                                                      point_clouds)
             position_ids = None
             cache_position = None
             self._point_spans = spans
 
-        decoder_kwargs: Dict[str, Any] = {
-            "input_ids": None,
-            "attention_mask": attention_mask,
-            "position_ids": position_ids,
-            "inputs_embeds": inputs_embeds,
-            "use_cache": use_cache,
-            _CACHE_KW: past_key_values,
-        }
-        if "cache_position" in _DECODER_PARAMS:
-            decoder_kwargs["cache_position"] = cache_position
-        if "return_dict" in _DECODER_PARAMS:
-            decoder_kwargs["return_dict"] = True
-        for name, value in (("output_attentions", output_attentions), ("output_hidden_states", output_hidden_states)):
-            if value is not None:
-                decoder_kwargs[name] = value
-        outputs = self.model(**decoder_kwargs)
+        outputs = self.model(**self._decoder_kwargs(
+            attention_mask, position_ids, inputs_embeds, use_cache, past_key_values, cache_position,
+            output_attentions, output_hidden_states,
+        ))
         hidden = outputs.last_hidden_state
         logits = self.lm_head(hidden[:, -logits_to_keep:, :] if logits_to_keep else hidden)
 
@@ -225,6 +202,42 @@ class SpatialLMLikeForCausalLM(Qwen2ForCausalLM):
             attentions=getattr(outputs, "attentions", None),
             **{_OUTPUT_CACHE: getattr(outputs, _OUTPUT_CACHE, None)},
         )
+
+    def _embed_points(self, input_ids: torch.Tensor, inputs_embeds: torch.Tensor,
+                      attention_mask: Optional[torch.Tensor], point_clouds: torch.Tensor) -> Tuple[Any, Any, Any]:
+        """Every scene's point tokens inserted at its prompt's point pad: ``(embeds, attention mask, spans)``."""
+        if attention_mask is None:  # transformers 5's generate drops an all-ones mask
+            attention_mask = torch.ones(input_ids.shape, dtype=torch.long, device=input_ids.device)
+        if point_clouds.shape[0] != input_ids.shape[0]:
+            raise ValueError(
+                f"point_clouds holds {point_clouds.shape[0]} scenes for a batch of {input_ids.shape[0]} prompts"
+            )
+        features = [
+            self.forward_point_cloud(point_clouds[i], inputs_embeds.device, inputs_embeds.dtype)
+            for i in range(point_clouds.shape[0])
+        ]
+        return self._insert_point_tokens(input_ids, inputs_embeds, attention_mask, features)
+
+    @staticmethod
+    def _decoder_kwargs(attention_mask, position_ids, inputs_embeds, use_cache, past_key_values, cache_position,
+                        output_attentions, output_hidden_states) -> Dict[str, Any]:
+        """The decoder's arguments under the installed transformers' names (cache, cache_position, return_dict)."""
+        decoder_kwargs: Dict[str, Any] = {
+            "input_ids": None,
+            "attention_mask": attention_mask,
+            "position_ids": position_ids,
+            "inputs_embeds": inputs_embeds,
+            "use_cache": use_cache,
+            _CACHE_KW: past_key_values,
+        }
+        if "cache_position" in _DECODER_PARAMS:
+            decoder_kwargs["cache_position"] = cache_position
+        if "return_dict" in _DECODER_PARAMS:
+            decoder_kwargs["return_dict"] = True
+        for name, value in (("output_attentions", output_attentions), ("output_hidden_states", output_hidden_states)):
+            if value is not None:
+                decoder_kwargs[name] = value
+        return decoder_kwargs
 
     def _insert_point_tokens(
         self,
