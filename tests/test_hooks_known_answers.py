@@ -188,3 +188,79 @@ def test_every_plugin_parameter_gets_a_gradient_when_the_only_scene_lacks_a_grou
     assert {n.split(".")[0] for n in params} == {"code_stem", "shift"} and len(params) > 10
     for name, p in params.items():
         assert p.grad is not None, f"{name} is outside the autograd graph (DDP would call it unused)"
+
+
+def test_a_call_interrupted_inside_the_encoder_leaves_no_frame_behind_the_next_call():
+    """An exception inside the backbone skips its post hook (the frame stays pushed); the next top-level call drops
+    such frames, runs normally and leaves the stack empty."""
+    host = _bare_host()
+    rgbb.wrap(host)
+    state = rgbb.get_plugin(host).state
+    s = make_scene(200, seed=50)
+    rows = append_groups(s["rows"], s["groups"])
+
+    def boom(module, args):
+        raise RuntimeError("boom")
+
+    handle = host.point_backbone.embedding.stem.linear.register_forward_pre_hook(boom)
+    with pytest.raises(RuntimeError, match="boom"), torch.no_grad():
+        host.point_backbone(_inp(rows))
+    handle.remove()
+    assert len(state.frames) == 1  # left behind by the interrupted call
+    with torch.no_grad():
+        host.point_backbone(_inp(rows))
+    assert state.frames == []
+
+
+def test_black_input_with_trained_code_columns_gives_the_unwrapped_tokens():
+    """No code columns, or all-zero ones, add nothing through the stem (``0 @ W_code^T``) and shift nothing, whatever
+    ``W_code`` and the shift's weights are."""
+    host = _bare_host()
+    unwrapped = copy.deepcopy(host.point_backbone)
+    rgbb.wrap(host)
+    _hand_set_plugin(host, seed=5)
+    s = make_scene(300, seed=51)
+    with torch.no_grad():
+        expected = unwrapped(_inp(s["rows"]))
+        no_columns = host.point_backbone(_inp(s["rows"]))
+        black = host.point_backbone(_inp(append_groups(s["rows"], torch.zeros_like(s["groups"]))))
+    torch.testing.assert_close(no_columns, expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(black, expected, atol=1e-6, rtol=0)
+
+
+class _LinearEncoder(nn.Module):
+    """A stage-less encoder (one token per point, no scene index in its output): the generic ``stem_path``
+    adapter's case, where the shift must treat the call as one scene."""
+
+    def __init__(self):
+        super().__init__()
+        self.embedding = nn.Module()
+        self.embedding.stem = nn.Module()
+        self.embedding.stem.linear = nn.Linear(6, 9)
+
+    def forward(self, data):
+        return self.embedding.stem.linear(data["feat"])
+
+
+def test_a_stage_less_encoders_single_scene_is_shifted_by_the_known_answer():
+    torch.manual_seed(0)
+    host = nn.Module()
+    host.point_backbone = _LinearEncoder()
+    host.point_proj = nn.Linear(9, 4)
+    rgbb.wrap(host, rgbb.RGBBConfig(alpha=0.4))
+    plugin = rgbb.get_plugin(host)
+    assert plugin.adapter_name == "stem_path"
+    _hand_set_plugin(host, seed=7)
+    s = make_scene(60, seed=52)
+    rows = append_groups(s["rows"], s["groups"])
+    stem = host.point_backbone.embedding.stem.linear
+    w_stem = torch.cat([stem.weight, plugin.code_stem.weight], dim=1).detach().double().numpy()
+    feat = rows[:, 3:].double().numpy()
+    h = feat @ w_stem.T + stem.bias.detach().double().numpy()  # one token per point: the widened stem by hand
+    groups = s["groups"].numpy()
+    prototypes = np.stack([h[groups == k + 1].mean(axis=0) for k in range(3)])
+    deltas = np_deltas(plugin.shift, prototypes, [True, True, True], _blocks(9))
+    w = np_softmax(np_mlp(plugin.shift.router, h))
+    with torch.no_grad():
+        got = host.point_backbone({"feat": rows[:, 3:], "batch": torch.zeros(60, dtype=torch.long)})
+    np.testing.assert_allclose(got.double().numpy(), h + 0.4 * (w @ deltas), atol=1e-5, rtol=1e-5)

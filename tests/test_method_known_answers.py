@@ -110,6 +110,14 @@ def test_each_group_gets_its_exact_colour_through_numpy_and_torch(intensity):
     assert torch.equal(codes_to_groups(torch.from_numpy(expected)), torch.tensor(groups))
 
 
+def test_float_group_ids_must_be_integral_everywhere():
+    with pytest.raises(ValueError, match="group ids must be integers"):
+        groups_to_codes(np.array([1.0, 1.5, 2.0]))  # one non-integral id among integral ones
+    with pytest.raises(ValueError, match="group ids must be integers"):
+        groups_to_codes(np.array([0.5]))
+    assert groups_to_codes(np.array([], dtype=np.float64)).shape == (0, 3)
+
+
 def test_group_counts_and_code_violations_count_by_hand():
     codes = np.array([[1, 0, 0], [0, 0.5, 0], [0, 0, 1], [0, 0, 0.25], [0, 0, 0]], dtype=np.float32)
     assert np.array_equal(group_counts(codes), [1, 1, 2])
@@ -146,10 +154,10 @@ def test_code_stem_term_is_code_times_w_code_transposed():
 
 # ------------------------------------------------------------------------------------------------ prototypes
 def test_mean_pool_averages_each_subset_and_leaves_empty_ones_zero():
-    feats = torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0], [10.0, -10.0], [0.0, 1.0]])
-    which = torch.tensor([0, 0, 2, 2, 2])
-    got = mean_pool(feats, which, 4)
-    expected = torch.tensor([[2.0, 3.0], [0.0, 0.0], [5.0, -1.0], [0.0, 0.0]])
+    feats = torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0], [10.0, -10.0], [0.0, 1.0], [7.0, 8.0]])
+    which = torch.tensor([0, 0, 2, 2, 2, 3])  # sizes 2, 0, 3, 1
+    got = mean_pool(feats, which, 5)
+    expected = torch.tensor([[2.0, 3.0], [0.0, 0.0], [5.0, -1.0], [7.0, 8.0], [0.0, 0.0]])
     torch.testing.assert_close(got, expected, atol=1e-6, rtol=0)
 
 
@@ -161,6 +169,10 @@ def test_budget_mask_keeps_exactly_budget_points_of_the_subset():
     kept = budget_mask(mask, 3, seed=5)
     assert int(kept.sum()) == 3 and not bool((kept & ~mask).any())
     assert torch.equal(kept, budget_mask(mask, 3, seed=5))  # seeded
+    # the documented choice: a permutation of the subset's points seeded by seed + the subset's size
+    index = torch.tensor([1, 4, 5, 9, 11, 12, 17])
+    chosen = index[torch.randperm(7, generator=torch.Generator().manual_seed(5 + 7))[:3]]
+    assert kept.nonzero(as_tuple=True)[0].tolist() == sorted(chosen.tolist())
     assert any(not torch.equal(kept, budget_mask(mask, 3, seed=s)) for s in range(6, 12))
 
 
