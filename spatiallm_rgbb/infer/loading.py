@@ -133,7 +133,8 @@ def load_model(
     if adapter is None:
         adapter = trained_adapter(path)
         if adapter is not None:
-            _note(f"note: {path} was trained with spatiallm-rgbb train: its adapter {adapter} is applied")
+            _note(f"note: {path} holds its RGBB adapter ({adapter}, written by spatiallm-rgbb train or quickstart "
+                  "--save_model): applied")
     if adapter is not None:
         model = _apply_adapter(model, Path(adapter))
         model.to(dev)
