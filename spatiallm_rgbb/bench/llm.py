@@ -479,8 +479,8 @@ def run_arm(cfg: LLMConfig, variant_name: str, seed: int, held: Held, device="cp
     return result
 
 
-def _f(v) -> str:
-    return "-" if v is None else f"{v:.3f}"
+def _f(v, digits: int = 3) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
 
 
 # ============================================================================================== summary
@@ -601,9 +601,9 @@ def run_llm(cfg: LLMConfig, device="cpu", log: Log = print, command: Optional[st
     results, skipped = _run_arm_sets(cfg, cfg.variants, held, device, log, deadline, parallel_seeds)
     table = aggregate(results)
     gate = llm_gate(table, held.floors, cfg)
-    log(f"[gate] {'PASSED' if gate['passed'] else 'FAILED'}: wall gap {gate['wall_gap']}, extent corr "
-        f"{gate['extent_corr']}, corrected wall F1 {gate['wall_f1_corrected']} vs constant "
-        f"{gate['constant_wall_f1_corrected']}")
+    log(f"[gate] {'PASSED' if gate['passed'] else 'FAILED'}: wall gap {_f(gate['wall_gap'], 4)}, extent corr "
+        f"{_f(gate['extent_corr'])}, corrected wall F1 {_f(gate['wall_f1_corrected'])} vs constant "
+        f"{_f(gate['constant_wall_f1_corrected'])}")
     gated = [v for v in cfg.gated_variants if v not in cfg.variants]
     if gate["passed"] and gated:
         more, more_skipped = _run_arm_sets(cfg, gated, held, device, log, deadline, parallel_seeds)

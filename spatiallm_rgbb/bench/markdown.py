@@ -121,8 +121,10 @@ def gate_section(bench: Mapping[str, Any]) -> List[str]:
     th = gate.get("thresholds", {})
     ok = gate.get("checks", {})
 
+    smoke = bench["config"].get("preset") == "quick"
+
     def mark(key):
-        return "pass" if ok.get(key) else "FAIL"
+        return "(smoke run)" if smoke else "pass" if ok.get(key) else "FAIL"
 
     lines = ["## Reading gate: does the raw host read its points?", "",
              "The pretrained raw-input host (the one every variant starts from), on the test split. Only when it "
