@@ -78,6 +78,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration_every", type=int, default=None, help="steps between calibration evaluations (default 1000)")
     p.add_argument("--calibration_variants", nargs="+", default=None, choices=[v.name for v in VARIANTS], metavar="NAME",
                    help="the calibration's arms (default raw rgbb_noshift)")
+    p.add_argument("--readout", action="store_true",
+                   help="run only the tier-1 interface read-out: encoder (+ plugin) + a structured set head trained "
+                        "jointly per variant and seed, decoded to layout text and scored (<out>/readout/)")
+    p.add_argument("--readout_steps", type=int, default=None, help="training steps per read-out run (default 800)")
+    p.add_argument("--readout_seeds", type=int, nargs="+", default=None, help="seeds of the read-out (default 0 1 2)")
+    p.add_argument("--readout_variants", nargs="+", default=None, choices=("raw", "rgbb_noshift", "full", "random_code"),
+                   metavar="NAME", help="the read-out's variants (default raw rgbb_noshift full random_code)")
+    p.add_argument("--readout_train_scenes", type=int, default=None, help="read-out: first training scenes (default all)")
+    p.add_argument("--readout_test_scenes", type=int, default=None, help="read-out: first test scenes (default all)")
+    p.add_argument("--device", default="cpu", help="read-out device: cpu or cuda (bf16 autocast on cuda)")
     p.add_argument("--gate_only", action="store_true",
                    help="pretrain the raw host and run the reading gate (and the probe with --probe), no variants")
     p.add_argument("--require_gate", action="store_true",
@@ -104,7 +114,9 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
                       ("max_new_tokens", "max_new_tokens"), ("jobs", "jobs"), ("threads", "threads"),
                       ("target", "target"), ("scene_preset", "scene_preset"), ("point_overrides", "point_overrides"),
                       ("pretrain_lr", "pretrain_learning_rate"), ("probe_steps", "probe_steps"),
-                      ("calibration_steps", "calibration_steps"), ("calibration_every", "calibration_every")):
+                      ("calibration_steps", "calibration_steps"), ("calibration_every", "calibration_every"),
+                      ("readout_steps", "readout_steps"), ("readout_train_scenes", "readout_train_scenes"),
+                      ("readout_test_scenes", "readout_test_scenes")):
         value = getattr(args, arg, None)
         if value is not None:
             changes[name] = value
@@ -120,9 +132,12 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         changes["probe_seeds"] = tuple(args.probe_seeds)
     if getattr(args, "scene_overrides", None) is not None:
         changes["scene_overrides"] = args.scene_overrides
+    for arg in ("readout_seeds", "readout_variants"):
+        if getattr(args, arg, None) is not None:
+            changes[arg] = tuple(getattr(args, arg))
     if getattr(args, "calibration_variants", None) is not None:
         changes["calibration_variants"] = tuple(args.calibration_variants)
-    for flag in ("probe", "require_gate", "calibrate"):
+    for flag in ("probe", "require_gate", "calibrate", "readout"):
         if getattr(args, flag, False):
             changes[flag] = True
     if args.variants is not None:
@@ -154,6 +169,16 @@ def run(args: argparse.Namespace) -> int:
         command = "spatiallm-rgbb bench " + " ".join(shlex.quote(a) for a in argv)
     else:  # called through the package CLI: sys.argv holds the whole command line
         command = "spatiallm-rgbb " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    if getattr(args, "readout", False):
+        from .readout import run_readout
+
+        try:
+            result = run_readout(cfg, device=args.device, command=command.strip())
+        except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(f"report: {result['report']['markdown']}")
+        return 0
     if args.report_only:
         try:
             paths = rebuild_report(cfg, command=command.strip())

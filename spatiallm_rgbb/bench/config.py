@@ -130,6 +130,14 @@ class BenchConfig:
     calibration_steps: int = 6000
     calibration_every: int = 1000
     calibration_variants: Tuple[str, ...] = ("raw", "rgbb_noshift")
+    readout: bool = False
+    readout_steps: int = 800
+    readout_seeds: Tuple[int, ...] = (0, 1, 2)
+    readout_variants: Tuple[str, ...] = ("raw", "rgbb_noshift", "full", "random_code")
+    readout_learning_rate: float = 3e-3
+    readout_train_scenes: Optional[int] = None
+    readout_test_scenes: Optional[int] = None
+    readout_augment: bool = True
 
     variants: Optional[Tuple[str, ...]] = None
     jobs: int = 1
@@ -157,6 +165,10 @@ class BenchConfig:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"BenchConfig.{name} must be a positive integer, got {getattr(self, name)!r}")
         self.calibration_variants = tuple(self.calibration_variants)
+        self.readout_seeds = tuple(int(s) for s in self.readout_seeds)
+        self.readout_variants = tuple(self.readout_variants)
+        if int(self.readout_steps) < 1 or not self.readout_seeds or not self.readout_variants:
+            raise ValueError("BenchConfig.readout_steps must be >= 1 and readout_seeds / readout_variants non-empty")
         if not self.calibration_variants:
             raise ValueError("BenchConfig.calibration_variants must list at least one variant")
         if not self.learning_rate > 0:
@@ -236,7 +248,9 @@ class BenchConfig:
         d = self.to_dict()
         for k in ("out_dir", "variants", "jobs", "threads", "preset", "probe", "probe_steps", "probe_seeds",
                   "probe_learning_rate", "probe_train_scenes", "probe_test_scenes", "require_gate", "calibrate",
-                  "calibration_steps", "calibration_every", "calibration_variants"):
+                  "calibration_steps", "calibration_every", "calibration_variants",
+                  "readout", "readout_steps", "readout_seeds", "readout_variants", "readout_learning_rate",
+                  "readout_train_scenes", "readout_test_scenes", "readout_augment"):
             d.pop(k, None)
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
