@@ -141,3 +141,8 @@ def test_two_step_run_writes_the_json_report_and_plot(tmp_path):
     run_readout(cfg, device="cpu", log=lambda *_: None, report=False)
     assert {p.name: p.stat().st_mtime for p in (tmp_path / "out" / "readout" / "runs").iterdir()} == before
     assert readout_fingerprint(cfg) != readout_fingerprint(BenchConfig(**{**cfg.to_dict(), "readout_steps": 3}))
+    # a report of a partial run: a missing (variant, seed) is listed, nothing trains
+    more = BenchConfig(**{**cfg.to_dict(), "readout_seeds": (0, 1, 2)})
+    partial = run_readout(more, device="cpu", log=lambda *_: None, train=False)
+    assert partial["missing"] == ["raw/seed2", "full/seed2"] and partial["readout"]["raw"]["wall_f1@0.25"]["n"] == 2
+    assert "UNFINISHED" in (tmp_path / "out" / "readout" / "readout.md").read_text()

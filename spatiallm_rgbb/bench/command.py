@@ -173,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         from .readout import run_readout
 
         try:
-            result = run_readout(cfg, device=args.device, command=command.strip())
+            result = run_readout(cfg, device=args.device, command=command.strip(), train=not args.report_only)
         except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

@@ -74,6 +74,7 @@ READOUT_COMPARISONS = (
 )
 HONESTY_METRICS = ("corr_wall_f1@0.25", "corr_door_f1@0.25", "corr_window_f1@0.25", "corr_door_f1@0.5",
                    "corr_window_f1@0.5", "corr_opening_miss@0.25", "door_f1@0.25", "window_f1@0.25")
+READOUT_VERSION = 1  # bump when the head, its loss, decoding or the training loop change (invalidates cached runs)
 WARMUP_STEPS = 30
 MAX_SHIFT_M = 1.0
 Log = Callable[[str], None]
@@ -92,11 +93,14 @@ READOUT_FIELDS = ("data_dir", "n_scenes", "data_seed", "scene_preset", "scene_ov
                   "readout_train_scenes", "readout_test_scenes", "readout_augment")
 
 
-def readout_fingerprint(cfg: BenchConfig, device: str = "cpu") -> str:
-    """A hash of what changes a read-out run: data, host, the read-out's budget, the package's plugin defaults
-    (a new default start / learning rate of the code columns invalidates the runs) and the device kind."""
+def readout_fingerprint(cfg: BenchConfig, device: str = "cpu", variant: Optional[str] = None) -> str:
+    """A hash of what changes a read-out run: data, host, the read-out's budget, the device kind and, unless
+    ``variant`` is ``raw`` (not wrapped), the package's plugin defaults (a new default start / learning rate of the
+    code columns invalidates the wrapped variants' runs)."""
     d = {k: getattr(cfg, k) for k in READOUT_FIELDS}
-    d["rgbb_defaults"] = RGBBConfig().to_dict()
+    d["version"] = READOUT_VERSION
+    if variant != "raw":
+        d["rgbb_defaults"] = RGBBConfig().to_dict()
     d["device"] = torch.device(device).type
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
@@ -349,7 +353,7 @@ def load_run(cfg: BenchConfig, variant: str, seed: int, device: str) -> Optional
     if not path.is_file():
         return None
     data = json.loads(path.read_text())
-    return data if data.get("readout_fingerprint") == readout_fingerprint(cfg, device) else None
+    return data if data.get("readout_fingerprint") == readout_fingerprint(cfg, device, variant) else None
 
 
 def _data(cfg: BenchConfig):
@@ -361,6 +365,25 @@ def _data(cfg: BenchConfig):
     return root, train_recs, test_recs
 
 
+def cached_scenes(cfg: BenchConfig) -> Tuple[List[Dict[str, Any]], List[Dict[str, Any]]]:
+    """The train and test scenes of :func:`readout_scenes`, preprocessed once per data / host grid and kept in
+    ``<out>/readout/scenes_<hash>.pt`` (every worker process loads them instead of preprocessing again)."""
+    key = {k: getattr(cfg, k) for k in ("data_dir", "n_scenes", "data_seed", "scene_preset", "scene_overrides",
+                                        "split", "num_bins", "readout_train_scenes", "readout_test_scenes")}
+    digest = hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    path = _paths(cfg)["out"] / f"scenes_{digest}.pt"
+    if path.is_file():
+        data = torch.load(path, weights_only=False)
+        return data["train"], data["test"]
+    _, train_recs, test_recs = _data(cfg)
+    train, test = readout_scenes(train_recs, cfg, "train"), readout_scenes(test_recs, cfg, "test")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    torch.save({"train": train, "test": test}, tmp)
+    os.replace(tmp, path)
+    return train, test
+
+
 def readout_worker(payload: Mapping[str, Any]) -> Dict[str, Any]:
     """One (variant, seed): load the scenes, train, decode, evaluate, write the run file (a spawned process)."""
     from .prepare import load_tokenizer
@@ -368,9 +391,11 @@ def readout_worker(payload: Mapping[str, Any]) -> Dict[str, Any]:
     cfg = BenchConfig.from_dict(payload["cfg"])
     variant, seed, device = payload["variant"], int(payload["seed"]), payload["device"]
     os.environ.setdefault("OMP_NUM_THREADS", str(cfg.threads))
-    log = print
-    _, train_recs, test_recs = _data(cfg)
-    train, test = readout_scenes(train_recs, cfg, "train"), readout_scenes(test_recs, cfg, "test")
+
+    def log(msg: str) -> None:
+        print(msg, flush=True)
+
+    train, test = cached_scenes(cfg)
     tokenizer = load_tokenizer(Path(cfg.out_dir))
     res = train_readout(variant, seed, train, test, tokenizer, cfg, device=device, log=log)
     paths = _paths(cfg)
@@ -379,7 +404,7 @@ def readout_worker(payload: Mapping[str, Any]) -> Dict[str, Any]:
     from .prepare import gt_dir_of
 
     summary, _ = evaluate_predictions(paths["meta"], gt_dir_of(cfg), pred)
-    data = {"readout_fingerprint": readout_fingerprint(cfg, device), "variant": variant, "seed": seed,
+    data = {"readout_fingerprint": readout_fingerprint(cfg, device, variant), "variant": variant, "seed": seed,
             "metrics": summary, **res}
     write_json(_run_file(cfg, variant, seed), data)
     log(f"[readout {variant} seed {seed}] corrected F1@.25 wall {summary.get('corr_wall_f1@0.25')} door "
@@ -442,9 +467,10 @@ def _floor_table(floors: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
 
 
 def run_readout(cfg: BenchConfig, device: str = "cpu", log: Log = print, command: Optional[str] = None,
-                report: bool = True) -> Dict[str, Any]:
+                report: bool = True, train: bool = True) -> Dict[str, Any]:
     """The read-out (module docstring) over ``cfg.readout_variants`` x ``cfg.readout_seeds`` with ``cfg.jobs``
-    worker processes; finished runs are reused. Writes ``<out>/readout/readout.json`` (and, with ``report``, the
+    worker processes; finished runs are reused. With ``train=False`` nothing trains: the report covers the finished
+    runs and lists the missing ones (``missing``; the markdown says UNFINISHED). Writes ``<out>/readout/readout.json`` (and, with ``report``, the
     markdown and the plot beside it) and returns the JSON's content (``readout`` {variant: {metric: {mean, std,
     seeds, values, n}}}, ``floors``, ``ceiling``, ``honesty``, ...)."""
     from .floors import prior_floors, quantization_ceiling
@@ -467,14 +493,22 @@ def run_readout(cfg: BenchConfig, device: str = "cpu", log: Log = print, command
     log(f"[readout] {len(plan)} runs ({len(variants)} variants x {len(cfg.readout_seeds)} seeds), {len(todo)} to run "
         f"with {cfg.jobs} job(s), {cfg.readout_steps} steps each, {len(train_recs)} train / {len(test_recs)} test "
         f"scenes, device {device}")
-    payloads = [{"cfg": cfg.to_dict(), "variant": v, "seed": s, "device": device} for v, s in todo]
-    run_workers(readout_worker, payloads, int(cfg.jobs))
-    runs = {}
+    if todo and train:
+        cached_scenes(cfg)  # preprocess once, before the workers start
+        payloads = [{"cfg": cfg.to_dict(), "variant": v, "seed": s, "device": device} for v, s in todo]
+        run_workers(readout_worker, payloads, int(cfg.jobs))
+    runs, missing = {}, []
     for v, s in plan:
         r = load_run(cfg, v, s, device)
         if r is None:
-            raise RuntimeError(f"read-out run {v} seed {s} did not finish")
+            if train:
+                raise RuntimeError(f"read-out run {v} seed {s} did not finish")
+            missing.append(f"{v}/seed{s}")
+            continue
         runs[(v, s)] = r
+    if not runs:
+        raise FileNotFoundError(f"no finished read-out run under {paths['runs']} for this config")
+    variants = tuple(v for v in variants if any(vv == v for vv, _ in runs))
     table = summarize(runs, variants)
     result = {
         "readout_fingerprint": readout_fingerprint(cfg, device),
@@ -485,7 +519,9 @@ def run_readout(cfg: BenchConfig, device: str = "cpu", log: Log = print, command
         "code_usage": {f"{v}/seed{s}": r.get("code_usage") for (v, s), r in runs.items()},
         "train_s": {f"{v}/seed{s}": r.get("train_s") for (v, s), r in runs.items()},
         "curves": {f"{v}/seed{s}": r.get("curve") for (v, s), r in runs.items()},
-        "lr_groups": {v: runs[(v, int(cfg.readout_seeds[0]))].get("lr_groups") for v in variants},
+        "lr_groups": {v: next(r for (vv, _), r in runs.items() if vv == v).get("lr_groups") for v in variants},
+        "missing": missing,
+        "git_commit": _git_commit(),
         "config": {k: getattr(cfg, k) for k in READOUT_FIELDS + ("readout_seeds", "readout_variants", "jobs",
                                                                  "threads")},
         "rgbb_defaults": RGBBConfig().to_dict(),
@@ -499,6 +535,17 @@ def run_readout(cfg: BenchConfig, device: str = "cpu", log: Log = print, command
 
         result["report"] = write_readout_report(result, paths["out"])
     return result
+
+
+def _git_commit() -> Optional[str]:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                             text=True, timeout=10)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def load_readout(cfg: BenchConfig) -> Optional[Dict[str, Any]]:

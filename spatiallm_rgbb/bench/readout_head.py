@@ -42,7 +42,7 @@ from ..layout import Layout
 from ..layout.entities import Door, Wall, Window
 
 OPENING_CLASSES = ("none", "door", "window")
-NONE_WEIGHT = 0.3
+NONE_WEIGHT = 1.0
 SCALE_M = 8.0  # metres: positions are divided by this inside the head
 _FOURIER = 6
 

@@ -54,6 +54,7 @@ def readout_markdown(result: Mapping[str, Any]) -> str:
     out = [
         "# Tier 1: the interface read-out",
         "",
+        *([f"**UNFINISHED**: runs still missing: {', '.join(result['missing'])}.", ""] if result.get("missing") else []),
         "A structured set head (learned queries, attention pooling over the point tokens, Hungarian set matching: "
         "walls, and openings with class, wall id by snapping to the nearest predicted wall, along-wall position, "
         "width, height) trained jointly with the point encoder (+ the plugin) from the same seeded start per seed, "
@@ -72,7 +73,7 @@ def readout_markdown(result: Mapping[str, Any]) -> str:
         f"{m.get('torch')}; {cfg.get('jobs')} worker process(es) x {cfg.get('threads')} thread(s)",
         f"- wall time of this invocation: {result.get('wall_time_s', 0):.0f} s; training time per run "
         + (f"{min(train_s):.0f}-{max(train_s):.0f} s (sum {sum(train_s):.0f} s)" if train_s else "–"),
-        f"- command: `{result.get('command')}`",
+        f"- command: `{result.get('command')}` (code at commit {result.get('git_commit')})",
         "",
         "## Corrected protocol (unsigned plane distance; the official test matches a parallel wall at any distance)",
         "",
