@@ -23,7 +23,7 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Union
+from typing import Any, Dict, List, Union
 
 import torch
 from torch import nn
@@ -38,7 +38,7 @@ from .plugin_state import PROJECTOR_PREFIX, WIDTH_KEYS, check_tensors, load_plug
 
 __all__ = [
     "CONFIG_NAME", "FORMAT_VERSION", "MODEL_CARD_NAME", "PROJECTOR_PREFIX", "SavedAdapter", "WEIGHTS_NAME",
-    "read_adapter", "resolve_adapter_path", "save_adapter",
+    "read_adapter", "resolve_adapter_path", "rgbb_keys_in", "save_adapter",
 ]
 
 CONFIG_NAME = "rgbb_config.json"
@@ -261,3 +261,20 @@ def read_adapter(directory: PathLike) -> SavedAdapter:
             f"{'holds' if has_projector else 'holds no'} projector tensors ({PROJECTOR_PREFIX}*)"
         )
     return SavedAdapter(directory=path, meta=meta, tensors=tensors, config=config)
+
+
+def rgbb_keys_in(folder: PathLike) -> List[str]:
+    """The ``rgbb.*`` tensor names in a ``save_pretrained`` folder's safetensors weights (header only): the plugin's
+    weights saved with a wrapped host, which a stock ``from_pretrained`` drops."""
+    from safetensors import safe_open
+
+    root = Path(os.fspath(folder))
+    index = root / "model.safetensors.index.json"
+    if index.is_file():
+        names = list(json.loads(index.read_text(encoding="utf-8")).get("weight_map", {}))
+    elif (root / "model.safetensors").is_file():
+        with safe_open(str(root / "model.safetensors"), framework="pt") as f:
+            names = list(f.keys())
+    else:
+        return []
+    return sorted(n for n in names if n.startswith("rgbb.") or ".rgbb." in n)

@@ -154,7 +154,7 @@ def _refuse_dropped_rgbb(model: nn.Module, path: str) -> None:
     """A local folder whose weights hold ``rgbb.*`` tensors loaded without its adapter: say so, do not go on."""
     if not Path(path).is_dir() or is_wrapped(model):
         return
-    from ..recipe.outputs import rgbb_keys_in
+    from ..adapter_io import rgbb_keys_in
 
     keys = rgbb_keys_in(path)
     if keys:

@@ -21,6 +21,7 @@ from typing import Any, List, Optional, Tuple, Union
 
 from transformers import TrainerCallback
 
+from ..adapter_io import rgbb_keys_in  # noqa: F401 - re-exported (the recipe's API)
 from ..atomic_io import atomic_write_json
 from ..train.checkpoint import ADAPTER_SUBDIR
 
@@ -72,22 +73,6 @@ def set_aside_incomplete(output_dir: PathLike) -> List[Tuple[Path, Path]]:
         folder.rename(target)
         moved.append((folder, target))
     return moved
-
-
-def rgbb_keys_in(folder: PathLike) -> List[str]:
-    """The ``rgbb.*`` tensor names in a ``save_pretrained`` folder's safetensors weights (header only)."""
-    from safetensors import safe_open
-
-    root = Path(folder)
-    index = root / "model.safetensors.index.json"
-    if index.is_file():
-        names = list(json.loads(index.read_text(encoding="utf-8")).get("weight_map", {}))
-    elif (root / "model.safetensors").is_file():
-        with safe_open(str(root / "model.safetensors"), framework="pt") as f:
-            names = list(f.keys())
-    else:
-        return []
-    return sorted(n for n in names if n.startswith("rgbb.") or ".rgbb." in n)
 
 
 def check_rgbb_weights_used(model: Any, folder: PathLike) -> None:
