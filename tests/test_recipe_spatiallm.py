@@ -140,8 +140,9 @@ def test_code_names_the_geometry_after_spatiallms_augmentation(world):
     agreements, angles = [], set()
     with RecipeSession(tuner, RecipeOptions(semantic_source="oracle")):
         template.register_spatiallm_templates(cutoff_len=4096, num_bins=1280, random_rotation=True)
-        plugin = template.TEMPLATES["spatiallm_qwen"].mm_plugin
-        assert type(plugin).__name__ == "RGBBSpatialLMPlugin" and isinstance(plugin, original)
+        for name in ("spatiallm_qwen", "spatiallm_llama"):  # both of SpatialLM's templates get the code columns
+            plugin = template.TEMPLATES[name].mm_plugin
+            assert type(plugin).__name__ == "RGBBSpatialLMPlugin" and isinstance(plugin, original), name
         for seed in range(3):
             np.random.seed(seed)
             out = plugin.get_mm_inputs([path], [messages])

@@ -9,10 +9,11 @@ whose ``model_type`` transformers does not know are registered first by importin
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
-from typing import Any, Optional, Tuple, Union
+from typing import Any, Iterator, Optional, Tuple, Union
 
 import torch
 import transformers
@@ -123,18 +124,20 @@ def load_model(
     path = str(model_path)
     ensure_host_registered(path, host_module, **hub_kwargs)
     tokenizer = _from_pretrained("tokenizer", AutoTokenizer.from_pretrained, path, **hub_kwargs)
-    model = _from_pretrained("weights", AutoModelForCausalLM.from_pretrained, path,
-                             **{_DTYPE_KW: torch_dtype}, **hub_kwargs)
+    own = trained_adapter(path)
+    if adapter is None and own is not None:
+        adapter = own
+        _note(f"note: {path} holds its RGBB adapter ({adapter}, written by spatiallm-rgbb train or quickstart "
+              "--save_model): applied")
+    # the host's from_pretrained skips the rgbb.* tensors of a trained folder (the adapter restores them): no warning
+    with _quiet_unused_weights(own is not None and adapter is not None):
+        model = _from_pretrained("weights", AutoModelForCausalLM.from_pretrained, path,
+                                 **{_DTYPE_KW: torch_dtype}, **hub_kwargs)
     model.to(dev)
     if hasattr(model, "set_point_backbone_dtype"):
         model.set_point_backbone_dtype(torch.float32)
     elif hasattr(model, "point_backbone"):
         model.point_backbone.to(torch.float32)
-    if adapter is None:
-        adapter = trained_adapter(path)
-        if adapter is not None:
-            _note(f"note: {path} holds its RGBB adapter ({adapter}, written by spatiallm-rgbb train or quickstart "
-                  "--save_model): applied")
     if adapter is not None:
         model = _apply_adapter(model, Path(adapter))
         model.to(dev)
@@ -142,6 +145,21 @@ def load_model(
         _refuse_dropped_rgbb(model, path)
     model.eval()
     return model, tokenizer
+
+
+@contextlib.contextmanager
+def _quiet_unused_weights(active: bool) -> Iterator[None]:
+    """While active, transformers' "Some weights of the model checkpoint ... were not used" warning is silenced."""
+    if not active:
+        yield
+        return
+    logger = transformers.utils.logging.get_logger("transformers.modeling_utils")
+    level = logger.level
+    logger.setLevel(40)  # ERROR
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def trained_adapter(model_path: PathLike) -> Optional[Path]:
