@@ -190,3 +190,31 @@ def test_rgbb_keys_and_stock_load_detection(tmp_path):
     assert outputs.rgbb_keys_in(tmp_path / "nothing") == []
     with pytest.raises(FileNotFoundError, match="no rgbb_adapter/"):
         outputs.load_trained(tmp_path)
+
+
+def test_infer_loads_a_trained_folder_wrapped_and_refuses_a_dropped_adapter(tmp_path, tokenizer):
+    """A folder like the command's output_dir (host + rgbb.* tensors in model.safetensors + rgbb_adapter/) loads
+    wrapped with the trained plugin weights; the same folder without rgbb_adapter/ is refused, not loaded bare."""
+    import shutil
+
+    import torch
+
+    from spatiallm_rgbb import is_wrapped, wrap
+    from spatiallm_rgbb.infer.loading import load_model
+    from spatiallm_rgbb.models.reference import build_reference_host
+
+    host, _ = build_reference_host(tokenizer=tokenizer, seed=1)
+    wrap(host)
+    with torch.no_grad():
+        for p in host.rgbb.parameters():
+            p.add_(0.01)
+    host.save_pretrained(tmp_path / "out")  # the Trainer's save_model: the state dict with rgbb.*
+    tokenizer.save_pretrained(tmp_path / "out")
+    outputs.save_final_adapter(host, tmp_path / "out")
+    model, _ = load_model(tmp_path / "out", dtype="float32", device="cpu")
+    assert is_wrapped(model)
+    for (name, a), b in zip(host.rgbb.state_dict().items(), model.rgbb.state_dict().values()):
+        assert torch.equal(a, b), name
+    shutil.rmtree(tmp_path / "out" / "rgbb_adapter")
+    with pytest.raises(ValueError, match="rgbb.\\* tensors .* no rgbb_adapter/ folder"):
+        load_model(tmp_path / "out", dtype="float32", device="cpu")

@@ -4,7 +4,7 @@ A tiny random-weight SpatialLM folder (SpatialLM's own SpatialLMQwenForCausalLM 
 SpatialLM's own create_dataset, SpatialLM's shipped configs/spatiallm_sft.yaml with CPU-sized overrides, and the
 installed console script, as a user runs it:
 
-- one process: RGBB terms in trainer_state.json, the adapter + complete marker in every checkpoint, the adapter in
+- one process: RGBB terms in trainer_state.json and SpatialLM's tensorboard reporter, the adapter + complete marker in every checkpoint, the adapter in
   output_dir, and load_trained(output_dir) giving the logits of the trained state (the Trainer's saved tensors);
 - two gloo ranks (FORCE_TORCHRUN=1 NPROC_PER_NODE=2): world size 2, checkpoints with the adapter;
 - resume after SIGKILL: a half-written last checkpoint is set aside and the run resumes from the last complete one;
@@ -65,8 +65,13 @@ def test_one_process_trains_logs_saves_and_reloads(world):
     from spatiallm_rgbb.adapter_io import read_adapter
     from spatiallm_rgbb.recipe import load_trained
 
-    out, log = _train(world, "one")
+    out, log = _train(world, "one", report_to="tensorboard", logging_dir=str(world / "one_tb"))
     assert "checked 3 record(s) of tiny_train" in log and "world size: 1" in log
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(next((world / "one_tb").rglob("events.out.tfevents.*")).parent)).Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"train/loss", "train/loss_ar", "train/loss_ratio", "train/routing_wall"} <= tags, sorted(tags)
     _check_checkpoints(out, (2, 4))
     assert (out / "rgbb_adapter" / "rgbb_adapter.safetensors").is_file()
     history = json.loads((out / "trainer_state.json").read_text())["log_history"]
