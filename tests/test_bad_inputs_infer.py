@@ -282,3 +282,17 @@ def test_sigkill_during_output_writes_leaves_a_complete_layout_and_ctrl_c_no_tra
     assert proc.returncode == 130, err[-3000:]
     assert "interrupted" in err and "--skip_existing" in err and "Traceback" not in err, err[-3000:]
     assert _complete_layout(out, n)
+
+
+@pytest.mark.slow  # a fresh interpreter
+def test_missing_local_model_path_fails_before_torch_is_imported(files, tmp_path):
+    """``-m ./no/such/folder``: one error line within seconds (no torch / transformers import, no Hub retries)."""
+    code = ("import sys; from spatiallm_rgbb.cli import main; rc = main(sys.argv[1:]); "
+            "print('torch' in sys.modules, file=sys.stderr); sys.exit(rc)")
+    proc = subprocess.run([sys.executable, "-c", code, "infer", "-p", str(files / SCENE), "-o", str(tmp_path / "o.txt"),
+                           "-m", "./no/such/model"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert lines[0] == ("spatiallm-rgbb infer: error: -m/--model_path ./no/such/model: no such folder (a local path; "
+                        "a Hub id looks like 'org/name')")
+    assert lines[1] == "False"  # torch was never imported

@@ -213,6 +213,11 @@ def run(args: argparse.Namespace) -> int:
         0 when every scene was written (or skipped), 2 on bad input or when any scene failed (each failure one
         ``error:`` line on stderr, at the end), 130 on Ctrl-C.
     """
+    try:
+        check_model_path(args.model_path)  # before torch / transformers are imported: a missing folder in a second
+    except FileNotFoundError as exc:
+        _error(str(exc))
+        return 2
     from tqdm import tqdm
 
     from .. import compat  # deferred: torch / transformers only when a command runs
