@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from ..codes import NUM_CODE_CHANNELS, codes_are_valid, validate_codes
-from ..method import code_stem_term
+from ..method import code_stem_term, code_term_share
 from .runtime import ModelHook
 from .state import CallFrame, CallState
 
@@ -108,4 +108,8 @@ class StemCodeHook(ModelHook):
                 "the RGBB feature hook needs the stem to see every input point once"
             )
         codes = frame.codes if frame.codes is not None else output.new_zeros(output.shape[0], NUM_CODE_CHANNELS)
-        return output + code_stem_term(codes, self.plugin.code_stem.weight, output)
+        term = code_stem_term(codes, self.plugin.code_stem.weight, output)
+        if frame.codes is not None and not frame.inner:
+            self.state.code_usage = {"code_stem_norm": self.plugin.code_stem_norm(),
+                                     "code_stem_share": code_term_share(term, output, frame.codes)}
+        return output + term

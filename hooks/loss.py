@@ -103,6 +103,7 @@ class RegularizerLossHook(ForwardWrapHook):
     def before(self, module: nn.Module, args: Tuple[Any, ...], kwargs: Dict[str, Any]) -> None:
         check_point_clouds(self._argument("point_clouds", args, kwargs), self.base_in_channels)
         self.state.scene_stats.clear()
+        self.state.code_usage = {}
         self.state.calls["host"] += 1
 
     def after(self, module: nn.Module, args: Tuple[Any, ...], kwargs: Dict[str, Any], output: Any) -> Any:
@@ -115,7 +116,7 @@ class RegularizerLossHook(ForwardWrapHook):
             return None
         terms = regularizer_terms(self.state.scene_stats, self.config.eps)
         if terms is None:
-            self.state.last_terms = {"loss_ar": loss.detach(), "loss": loss.detach()}
+            self.state.last_terms = {"loss_ar": loss.detach(), "loss": loss.detach(), **self.state.code_usage}
             return None
         share = micro_batch_share(labels, kwargs.get("num_items_in_batch"))
         total = regularized_loss(loss, terms, self.config, share)
@@ -129,6 +130,7 @@ class RegularizerLossHook(ForwardWrapHook):
             "foreground_scenes": terms["foreground_scenes"].detach(),
             "share": share.detach() if isinstance(share, torch.Tensor) else torch.tensor(float(share)),
             "loss": total.detach(),
+            **self.state.code_usage,
         }
         if is_tuple:
             return (total,) + tuple(output[1:])

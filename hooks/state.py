@@ -55,6 +55,9 @@ class CallState:
         last_terms: the loss terms of the last training forward (``spatiallm_rgbb.last_loss_terms``).
         calls: counters of host forwards, top-level backbone calls and filtered passes.
         inner_stage_batch: the final stage's ``batch`` of the last filtered pass.
+        code_usage: how much the code entered the stem at the last top-level backbone call with a code:
+            ``code_stem_norm`` (Frobenius norm of ``W_code``) and ``code_stem_share`` (RMS of the code term over
+            the RMS of the stem's own pre-activation, over the coloured points), both detached 0-dim tensors.
     """
 
     frames: List[CallFrame] = field(default_factory=list)
@@ -63,6 +66,7 @@ class CallState:
     last_terms: Dict[str, Any] = field(default_factory=dict)
     calls: Dict[str, int] = field(default_factory=lambda: {"backbone": 0, "filtered": 0, "host": 0})
     inner_stage_batch: Optional[torch.Tensor] = None
+    code_usage: Dict[str, torch.Tensor] = field(default_factory=dict)
 
     @contextmanager
     def filtered_pass(self) -> Iterator[None]:
@@ -92,4 +96,5 @@ class CallState:
         self.frames.clear()
         self.scene_stats.clear()
         self.inner_stage_batch = None
+        self.code_usage = {}
 

@@ -6,7 +6,9 @@ reads the field:
 - ``"live"``: at every forward (changing ``config.alpha`` on a wrapped model takes effect at the next call);
 - ``"wrap"``: once, when :func:`spatiallm_rgbb.wrap` builds the plugin (the module structure depends on it; to
   change it, ``unwrap`` and ``wrap`` again);
-- ``"set_trainable"``: when the plugin's trainable flags are set (``wrap``, ``apply_freezing``, ``apply_lora``).
+- ``"set_trainable"``: when the plugin's trainable flags are set (``wrap``, ``apply_freezing``, ``apply_lora``);
+- ``"optimizer"``: when the optimizer is built (:func:`spatiallm_rgbb.train.create_rgbb_optimizer`, the ``train``
+  command): the plugin's own parameter group and its learning rate.
 
 Every value is validated in one place, :func:`check_field`, on construction AND on every later assignment, and
 :meth:`RGBBConfig.from_saved` applies the same checks to a saved file (naming the file).
@@ -29,6 +31,7 @@ class ConfigTypeError(TypeError, ValueError):
 
 PrototypePasses = Literal["auto", "batched", "separate"]
 PrototypeGrad = Literal["auto", "always", "never"]
+CodeInit = Literal["matched", "linear", "zero"]
 
 # the fields every format-1 rgbb_config.json carries: the first save_adapter (2026-12-12) wrote exactly these
 # (plus "extra"); the prototype options and train_code_stem came later and default when absent
@@ -64,6 +67,9 @@ _SPECS: Dict[str, Tuple[str, Any]] = {
     "prototype_point_budget": ("optional_int", ">=1"),
     "prototype_seed": ("int", ">=0"),
     "train_code_stem": ("bool", None),
+    "code_init": ("literal", ("matched", "linear", "zero")),
+    "plugin_lr": ("optional_float", ">0"),
+    "plugin_lr_ratio": ("optional_float", ">0"),
 }
 
 
@@ -110,7 +116,7 @@ def check_field(name: str, value: Any) -> Any:
         if kind == "literal" and value not in extra:
             raise ValueError(f"RGBBConfig.{name} must be one of {list(extra)}, got {value!r}")
         return value
-    if kind == "optional_int" and value is None:
+    if kind in ("optional_int", "optional_float") and value is None:
         return None
     out = _number(name, value, integral=kind in ("int", "optional_int"))
     _in_range(name, out, extra)
@@ -163,6 +169,16 @@ class RGBBConfig:
                                "the class-filtered passes and the shift, and with a frozen encoder nothing "
                                "back-propagates into the encoder (the cheapest recipe). True is the paper's "
                                "method", "set_trainable")
+    code_init: CodeInit = _f("matched", "how the stem's 3 new code columns start in a new adapter: 'matched' "
+                             "(uniform, with the RMS of the host stem's own input columns), 'linear' (as "
+                             "torch.nn.Linear starts a stem with 3 more inputs: uniform in +-1/sqrt(base + 3)) or "
+                             "'zero'; an all-black input gives the unwrapped model's output whatever the start; a "
+                             "loaded adapter keeps its saved values", "wrap")
+    plugin_lr: Optional[float] = _f(1e-3, "learning rate of the plugin's own optimizer group (code columns, shift, "
+                                    "ratio head) in spatiallm_rgbb.train.create_rgbb_optimizer and the train "
+                                    "command; None: the host's learning rate; > 0", "optimizer")
+    plugin_lr_ratio: Optional[float] = _f(None, "when set, the plugin group's learning rate is this multiple of the "
+                                          "host's learning rate and plugin_lr is not used; > 0", "optimizer")
 
     def __setattr__(self, name: str, value: Any) -> None:
         super().__setattr__(name, check_field(name, value))

@@ -34,6 +34,22 @@ def code_stem_term(codes: torch.Tensor, weight: torch.Tensor, like: torch.Tensor
     return F.linear(codes.to(device=like.device, dtype=like.dtype), weight.to(like.dtype))
 
 
+def code_term_share(term: torch.Tensor, base: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+    """The code term's share of the stem pre-activation: ``RMS(term) / RMS(base)`` over the coloured points.
+
+    Args:
+        term: (n, stem width) ``code @ W_code^T``; base: (n, stem width) the stem's own output (x @ W^T + b);
+        codes: (n, 3) the code (a point is coloured when any channel is non-zero).
+    Returns:
+        a detached 0-dim float32 tensor; 0 when no point is coloured.
+    """
+    with torch.no_grad():  # masked sums, no boolean indexing: no host sync on an accelerator
+        coloured = codes.ne(0).any(dim=-1).to(device=term.device, dtype=torch.float32)[:, None]
+        t = (term.float().pow(2) * coloured).sum()
+        b = (base.float().pow(2) * coloured).sum()
+        return (t / b.clamp_min(1e-24)).sqrt()
+
+
 # ------------------------------------------------------------------------------------------------ prototypes
 def mean_pool(feats: torch.Tensor, which: torch.Tensor, n: int) -> torch.Tensor:
     """(m, C) token features, (m,) subset index in [0, n) -> (n, C) mean token per subset (0 for an empty one)."""

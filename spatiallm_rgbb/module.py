@@ -26,6 +26,9 @@ FORBIDDEN_SUBSTRINGS = ("model", "point_backbone", "lm_head")
 class RGBBAdapterModule(nn.Module):
     """The stem's 3 code columns and the routed semantic shift.
 
+    The code columns are created at zero; :func:`spatiallm_rgbb.wrap` then starts them as ``config.code_init``
+    says (:meth:`init_code_columns`) unless it loads a saved adapter.
+
     Args:
         config: the adapter configuration.
         stem_width: output width of the backbone's stem Linear (Sonata: ``enc_channels[0]``).
@@ -80,6 +83,32 @@ class RGBBAdapterModule(nn.Module):
             if p is not None and p._version != version and not name.startswith(tuple(skip_prefixes)):
                 changed.append(name)
         return changed
+
+    @torch.no_grad()
+    def init_code_columns(self, stem_weight: torch.Tensor) -> None:
+        """Start the code columns as ``config.code_init`` says (a new adapter; a loaded one overwrites them).
+
+        ``"matched"``: uniform in ``[-b, b]`` with ``b = sqrt(3) * RMS(stem_weight)``, so the (stem width x 3) code
+        columns have the RMS of the host stem's own (stem width x base) input columns, whether the stem is
+        freshly initialised or pretrained; ``"linear"``: ``b = 1 / sqrt(base + 3)``, the bound ``torch.nn.Linear``
+        gives a stem with ``base + 3`` inputs; ``"zero"``: zeros. Draws from torch's global RNG (as any module init).
+        """
+        w = self.code_stem.weight
+        if self.config.code_init == "zero":
+            w.zero_()
+            return
+        if self.config.code_init == "linear":
+            bound = 1.0 / float(self.base_in_channels + NUM_CODE_CHANNELS) ** 0.5
+        else:
+            bound = float(stem_weight.detach().float().pow(2).mean().sqrt()) * 3.0 ** 0.5
+        if not bound > 0.0:  # an all-zero stem has no scale to match
+            raise ValueError("code_init='matched' needs a stem Linear with non-zero weights to match; got an all-zero "
+                             "stem weight (use RGBBConfig(code_init='zero'))")
+        w.copy_(torch.empty(w.shape, dtype=torch.float32).uniform_(-bound, bound).to(w.device))
+
+    def code_stem_norm(self) -> torch.Tensor:
+        """Frobenius norm of ``W_code`` (stem width x 3), detached: how far the code columns are from zero."""
+        return self.code_stem.weight.detach().norm()
 
     def set_trainable(self, enabled: bool = True) -> None:
         """``requires_grad = enabled`` on every plugin parameter, except the stem's code columns when the config

@@ -14,8 +14,8 @@ AUC and average precision (AP). Variants:
 
 Two modes. ``joint`` (above; ``cfg.probe_steps`` > 0) asks whether a trained encoder can carry the code through its
 pooling. ``frozen`` (always, cheap) is a linear probe proper: the seeded encoder is frozen at its random
-initialisation, the wrapped variants' code columns are initialised like the stem's other input columns (uniform,
-bound 1/sqrt(stem inputs); a fresh wrap starts them at zero), and only the linear head is trained (full batch,
+initialisation, the wrapped variants' code columns start as a fresh wrap starts them (``RGBBConfig.code_init``
+"matched": uniform, with the RMS of the stem's own input columns), and only the linear head is trained (full batch,
 ``FROZEN_HEAD_STEPS`` AdamW steps on the cached tokens): does a random encoder's pooling keep the code linearly
 readable? Frozen rows are named ``frozen_<variant>`` (no ``rgbb_shift``: the shift starts at exactly zero).
 Every (mode, variant, seed) is cached in ``probe/runs/`` and reused while the probe fingerprint matches.
@@ -23,14 +23,15 @@ Every (mode, variant, seed) is cached in ``probe/runs/`` and reused while the pr
 Slices: ``thin`` (door / window tokens of openings whose width is at most the first quartile of that class's test
 widths, against every negative token) and ``clutter`` (furniture tokens of scenes whose furniture count is at
 least the third quartile). The encoder is trained here only to find out whether the information can pass the
-pooling: with a frozen randomly initialised encoder the code columns of a fresh wrap are zero and every RGBB
-variant would equal ``raw`` by construction.
+pooling. :class:`ProbeTraining` sets the learning rates (encoder, plugin, head) and the code start; the bench uses
+one shared rate (:meth:`ProbeTraining.from_bench`), the code-start sweep (``benchmarks/code_start.py``) varies them.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -44,6 +45,7 @@ from ..data.preprocess import preprocess_point_cloud
 from .config import BenchConfig
 from .hosts import build_host
 from .io import write_json
+from ..train.optim import plugin_learning_rate
 from .prepare import HOST_COLUMNS, data_dir_of, load_tokenizer, random_code_control, split_records
 from .train import fmt as _round
 
@@ -210,13 +212,39 @@ def probe_scenes(records: Sequence, cfg: BenchConfig, split: str) -> List[Dict[s
     return out
 
 
-def _probe_model(variant: str, tokenizer, cfg: BenchConfig, seed: int):
+@dataclass(frozen=True)
+class ProbeTraining:
+    """How a joint probe trains (the code-start sweep varies these; the bench uses :meth:`from_bench`).
+
+    Attributes:
+        host_lr: learning rate of the host's encoder parameters.
+        head_lr: learning rate of the linear read-out (the consumer of the tokens).
+        plugin_lr: learning rate of the plugin's parameters (code columns, shift); None: the config's rule
+            (:func:`spatiallm_rgbb.train.plugin_learning_rate` with ``host_lr``).
+        code_init: ``RGBBConfig.code_init`` of the wrapped variants.
+        log_every: steps between the recorded ``W_code`` norm / code-share values (0: none).
+    """
+
+    host_lr: float
+    head_lr: float
+    plugin_lr: Optional[float] = None
+    code_init: str = "matched"
+    log_every: int = 0
+
+    @classmethod
+    def from_bench(cls, cfg: BenchConfig) -> "ProbeTraining":
+        """The bench's probe: every parameter at ``cfg.probe_learning_rate`` (one shared lr), default start."""
+        lr = float(cfg.probe_learning_rate)
+        return cls(host_lr=lr, head_lr=lr, plugin_lr=lr)
+
+
+def _probe_model(variant: str, tokenizer, cfg: BenchConfig, seed: int, code_init: str = "matched"):
     model = build_host("sonata", tokenizer, cfg, seed)
     torch.manual_seed(seed + 200_003)
     if variant in ("rgbb", "random_code"):
-        wrap(model, RGBBConfig(use_shift=False))
+        wrap(model, RGBBConfig(use_shift=False, code_init=code_init))
     elif variant == "rgbb_shift":
-        wrap(model, RGBBConfig())
+        wrap(model, RGBBConfig(code_init=code_init))
     elif variant != "raw":
         raise ValueError(f"unknown probe variant {variant!r}; expected one of {PROBE_VARIANTS}")
     return model
@@ -232,10 +260,27 @@ def _tokens(model, capture: TokenCapture, ids: torch.Tensor, scene: Mapping[str,
     return tokens, capture.token_of_row(rows.shape[0])
 
 
-def train_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokenizer, cfg: BenchConfig) -> Dict[str, Any]:
-    """Train encoder (+ plugin) + linear read-out for one (variant, seed); per-token scores and labels on ``test``."""
+def _probe_optimizer(model, head: torch.nn.Module, training: ProbeTraining) -> torch.optim.Optimizer:
+    """AdamW over the encoder (host lr), the plugin (its own lr) and the head (head lr); no weight decay."""
+    groups = [{"params": [p for p in model.point_backbone.parameters() if p.requires_grad], "lr": training.host_lr},
+              {"params": list(head.parameters()), "lr": training.head_lr}]
+    if is_wrapped(model):
+        plugin = get_plugin(model)
+        lr = training.plugin_lr if training.plugin_lr is not None else plugin_learning_rate(plugin.config,
+                                                                                              training.host_lr)
+        groups.append({"params": [p for p in plugin.parameters() if p.requires_grad], "lr": lr})
+    return torch.optim.AdamW(groups, weight_decay=0.0)
+
+
+def train_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokenizer, cfg: BenchConfig,
+                training: Optional[ProbeTraining] = None) -> Dict[str, Any]:
+    """Train encoder (+ plugin) + linear read-out for one (variant, seed); per-token scores and labels on ``test``.
+
+    ``training`` (default :meth:`ProbeTraining.from_bench`) sets the learning rates and the code start. With
+    ``training.log_every`` the result's ``code_usage`` lists ``{step, code_stem_norm, code_stem_share}``."""
+    training = training or ProbeTraining.from_bench(cfg)
     torch.set_num_threads(int(cfg.threads))
-    model = _probe_model(variant, tokenizer, cfg, seed)
+    model = _probe_model(variant, tokenizer, cfg, seed, training.code_init)
     capture = TokenCapture(model)
     ids = tokenizer("<|point_start|><|point_pad|><|point_end|>", add_special_tokens=False,
                     return_tensors="pt")["input_ids"]
@@ -245,15 +290,17 @@ def train_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokeni
     params = list(model.point_backbone.parameters()) + list(head.parameters())
     if is_wrapped(model):
         params += list(get_plugin(model).parameters())
-    opt = torch.optim.AdamW([p for p in params if p.requires_grad], lr=cfg.probe_learning_rate, weight_decay=0.0)
+    opt = _probe_optimizer(model, head, training)
     pos = np.array([[s["voxel"][t].mean() for t in PROBE_TARGETS] for s in train]).mean(axis=0)
     pos_weight = torch.tensor(np.clip((1 - pos) / np.maximum(pos, 1e-4), 1.0, 100.0), dtype=torch.float32)
     t0 = time.perf_counter()
     model.train()
-    losses = []
+    losses, usage = [], []
     for step in range(int(cfg.probe_steps)):
         scene = train[step % len(train)]
         tokens, tok_of_row = _tokens(model, capture, ids, scene, variant)
+        if training.log_every and step % training.log_every == 0 and is_wrapped(model):
+            usage.append(_code_usage(model, step))
         lab = token_labels(tok_of_row, tokens.shape[0], scene["voxel"])
         y = torch.as_tensor(np.stack([lab[t] for t in PROBE_TARGETS], axis=1), dtype=torch.float32)
         loss = F.binary_cross_entropy_with_logits(head(tokens.float()), y, pos_weight=pos_weight)
@@ -268,10 +315,20 @@ def train_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokeni
     with torch.no_grad():
         for scene in test:
             tokens, tok_of_row = _tokens(model, capture, ids, scene, variant)
-            lab = token_labels(tok_of_row, tokens.shape[0], scene["voxel"])
-            per_scene.append((torch.sigmoid(head(tokens.float())).numpy(), lab))
+            per_scene.append((torch.sigmoid(head(tokens.float())).numpy(),
+                              token_labels(tok_of_row, tokens.shape[0], scene["voxel"])))
+    if training.log_every and is_wrapped(model):
+        _tokens(model, capture, ids, train[0], variant)
+        usage.append(_code_usage(model, int(cfg.probe_steps)))
     capture.remove()
-    return {"per_scene": per_scene, "train_s": train_s, "final_loss": float(np.mean(losses[-20:])) if losses else None}
+    return {"per_scene": per_scene, "train_s": train_s, "final_loss": float(np.mean(losses[-20:])) if losses else None,
+            "code_usage": usage}
+
+
+def _code_usage(model, step: int) -> Dict[str, float]:
+    """The plugin's code-usage reading of the last forward (``CallState.code_usage``) at ``step``."""
+    got = get_plugin(model).state.code_usage
+    return {"step": int(step), **{k: float(v) for k, v in got.items()}}
 
 
 def score_probe(per_scene: Sequence, test: Sequence) -> Dict[str, Dict[str, Optional[float]]]:
@@ -330,22 +387,10 @@ def summarize_probe(runs: Mapping[Tuple[str, int], Mapping[str, Any]]) -> Dict[s
     return out
 
 
-def _init_code_columns(model) -> None:
-    """Code columns initialised like the stem's other input columns (frozen mode; a fresh wrap has zeros)."""
-    stem = get_plugin(model).code_stem
-    fan_in = stem.in_features + model.point_backbone.embedding.stem.linear.in_features
-    bound = 1.0 / float(np.sqrt(fan_in))
-    with torch.no_grad():
-        stem.weight.uniform_(-bound, bound)
-
-
 def frozen_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokenizer, cfg: BenchConfig) -> Dict[str, Any]:
     """The frozen-encoder linear probe of one (variant, seed) (module docstring); same return as :func:`train_probe`."""
     torch.set_num_threads(int(cfg.threads))
-    model = _probe_model(variant, tokenizer, cfg, seed)
-    if is_wrapped(model):
-        torch.manual_seed(seed + 400_009)
-        _init_code_columns(model)
+    model = _probe_model(variant, tokenizer, cfg, seed)  # the default code start ("matched"): the code is non-zero
     model.eval()
     capture = TokenCapture(model)
     ids = tokenizer("<|point_start|><|point_pad|><|point_end|>", add_special_tokens=False,

@@ -6,6 +6,8 @@
   PEFT runs, ``save_adapter`` output from a checkpoint.
 * :func:`apply_lora`, :func:`save_lora_bundle`, :func:`load_lora_bundle`: PEFT LoRA on the LLM beside the
   trainable RGBB adapter and projector.
+* :func:`create_rgbb_optimizer`, :func:`rgbb_parameter_groups`: the plugin's own optimizer group and learning
+  rate (``RGBBConfig.plugin_lr`` / ``plugin_lr_ratio``) for the stock Trainer (``optimizers=``).
 * :func:`apply_freezing`: SpatialLM's freezing recipes (``train_proj_only``, ``freeze_point_tower``,
   ``freeze_language_tower``) as one argument.
 * :func:`training_footprint`, :func:`spatiallm11_parameter_report`: trainable-parameter and optimizer-state sizes.
@@ -31,6 +33,7 @@ from .lora import (
     route_tuner_through_call,
     save_lora_bundle,
 )
+from .optim import create_rgbb_optimizer, plugin_learning_rate, rgbb_parameter_groups
 from .memory import TrainingFootprint, optimizer_state_bytes, saving, spatiallm11_parameter_report, training_footprint
 
 __all__ = [
@@ -47,13 +50,16 @@ __all__ = [
     "allow_numpy_rng_state",
     "apply_freezing",
     "apply_lora",
+    "create_rgbb_optimizer",
     "encode_sample",
     "find_wrapped_host",
     "is_lora_bundle",
     "load_checkpoint_tensors",
     "load_lora_bundle",
     "optimizer_state_bytes",
+    "plugin_learning_rate",
     "restore_adapter",
+    "rgbb_parameter_groups",
     "route_tuner_through_call",
     "save_lora_bundle",
     "saving",

@@ -12,6 +12,9 @@ optimizer steps since the previous log:
 ``entropy``                  the routing entropy H(w) (mean over scenes), the term subtracted with lambda_entropy
 ``routing_furniture`` etc.   mean router weight per group (furniture, wall, opening)
 ``loss_total``               L_AR + l_ratio * ratio + l_budget * budget - l_entropy * entropy, what was optimised
+``code_stem_norm``           Frobenius norm of the stem's code columns ``W_code`` at the log (is the code used?)
+``code_stem_share``          the code term's share of the stem pre-activation (RMS ratio over coloured points),
+                             mean over the micro-batches with a code since the previous log
 ============================ ===================================================================================
 
 Averaging follows what the optimiser sees. When the Trainer passes ``num_items_in_batch`` (token-sum
@@ -87,6 +90,7 @@ class RGBBLoggingCallback(TrainerCallback):
         self._host_calls = 0
         self._last_recorded: Any = None
         self._warned = False
+        self._shares: List[torch.Tensor] = []
 
     # ------------------------------------------------------------------------------------------ capture
     def _capture(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
@@ -103,6 +107,8 @@ class RGBBLoggingCallback(TrainerCallback):
         if share is None:
             share = micro_batch_share(labels, kwargs.get("num_items_in_batch"))
         self._record(terms, share)
+        if "code_stem_share" in terms:
+            self._shares.append(terms["code_stem_share"].detach().float().reshape(()))
         self._last_recorded = get_plugin(module).state.last_terms
 
     def _record(self, terms: Dict[str, Any], share: Any) -> None:
@@ -216,6 +222,8 @@ class RGBBLoggingCallback(TrainerCallback):
         self._acc = None
         acc = self._all_reduce(acc, args)
         values = self.summarize(acc)
+        if values:
+            values.update(self._code_usage())
         logs.update(values)
         if state.log_history and state.log_history[-1].get("step") == state.global_step:
             entry = state.log_history[-1]
@@ -241,6 +249,15 @@ class RGBBLoggingCallback(TrainerCallback):
                 out[p + key] = float(acc[3 + i]) / weight
             for i, key in enumerate(ROUTING_KEYS):
                 out[p + key] = float(acc[6 + i]) / w_terms
+        return out
+
+    def _code_usage(self) -> Dict[str, float]:
+        """``code_stem_norm`` now and the mean ``code_stem_share`` since the previous log (module docstring)."""
+        p = self.prefix
+        out = {p + "code_stem_norm": float(get_plugin(self._host).code_stem_norm())}
+        if self._shares:
+            out[p + "code_stem_share"] = float(torch.stack([s.cpu() for s in self._shares]).mean())
+        self._shares.clear()
         return out
 
     def _all_reduce(self, acc: torch.Tensor, args) -> torch.Tensor:
