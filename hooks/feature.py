@@ -1,4 +1,4 @@
-"""The feature hook: the RGBB code enters the encoder's stem as 3 extra zero-initialised input columns.
+"""The feature hook: the RGBB code enters the encoder's stem as 3 extra input columns (``RGBBConfig.code_init``).
 
 Two small hook objects (attached by :class:`~spatiallm_rgbb.hooks.runtime.HookRuntime`):
 

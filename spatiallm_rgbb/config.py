@@ -169,7 +169,7 @@ class RGBBConfig:
                                "the class-filtered passes and the shift, and with a frozen encoder nothing "
                                "back-propagates into the encoder (the cheapest recipe). True is the paper's "
                                "method", "set_trainable")
-    code_init: CodeInit = _f("matched", "how the stem's 3 new code columns start in a new adapter: 'matched' "
+    code_init: CodeInit = _f("linear", "how the stem's 3 new code columns start in a new adapter: 'matched' "
                              "(uniform, with the RMS of the host stem's own input columns), 'linear' (as "
                              "torch.nn.Linear starts a stem with 3 more inputs: uniform in +-1/sqrt(base + 3)) or "
                              "'zero'; an all-black input gives the unwrapped model's output whatever the start; a "

@@ -122,8 +122,9 @@ def test_calibration_resumes_after_an_interruption_and_is_reported(tmp_path, mon
         assert "extent_corr" in e and e["extent_mae_m"] >= 0
         assert 0 <= e["door_count_acc"] <= 1 and 0 <= e["window_count_prior_acc"] <= 1
         assert e["along_wall_err_m"] >= 0 and e["along_wall_mean_err_m"] >= 0 and e["door_attention_ratio"] > 0
-    # a fresh wrap's code columns start at zero: both arms start as the same model
-    assert rgbb["curve"][0]["nll_door"] == pytest.approx(raw["curve"][0]["nll_door"], abs=1e-6)
+    # a fresh wrap's code columns start non-zero (RGBBConfig.code_init="linear"): the RGBB arm reads its code from
+    # the first step, so the two arms differ already at step 0 (same host weights, same data)
+    assert rgbb["curve"][0]["nll_door"] != pytest.approx(raw["curve"][0]["nll_door"], abs=1e-7)
 
     data = json.loads((tmp_path / "bench" / "results.json").read_text())
     assert set(data["calibration"]["arms"]) == {"raw", "rgbb_noshift"}

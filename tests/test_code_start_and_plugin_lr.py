@@ -57,13 +57,13 @@ def test_zero_start_is_zero(host):
     assert torch.count_nonzero(rgbb.get_plugin(host).code_stem.weight) == 0
 
 
-def test_the_default_start_is_non_zero_and_black_input_still_gives_the_unwrapped_logits(host, prompt, scene):
-    assert rgbb.RGBBConfig().code_init != "zero"
+@pytest.mark.parametrize("start", ["matched", "linear"])
+def test_a_non_zero_start_keeps_black_input_at_the_unwrapped_logits(host, prompt, scene, start):
     rows = scene["rows"][None]
     host.eval()
     with torch.no_grad():
         expected = host(**prompt, point_clouds=rows).logits
-        rgbb.wrap(host)
+        rgbb.wrap(host, rgbb.RGBBConfig(code_init=start))
         assert torch.count_nonzero(rgbb.get_plugin(host).code_stem.weight) > 0
         black = host(**prompt, point_clouds=rgbb.append_groups(rows, torch.zeros(1, rows.shape[1], dtype=torch.long))).logits
         plain = host(**prompt, point_clouds=rows).logits
@@ -99,6 +99,7 @@ def test_plugin_learning_rate_rule():
     assert plugin_learning_rate(rgbb.RGBBConfig(plugin_lr=2e-3), 1e-5) == pytest.approx(2e-3)
     assert plugin_learning_rate(rgbb.RGBBConfig(plugin_lr=2e-3, plugin_lr_ratio=10.0), 1e-5) == pytest.approx(1e-4)
     assert plugin_learning_rate(rgbb.RGBBConfig(plugin_lr=None), 3e-4) == pytest.approx(3e-4)
+    assert plugin_learning_rate(rgbb.RGBBConfig(plugin_lr=None, plugin_lr_ratio=4.0), 3e-4) == pytest.approx(1.2e-3)
 
 
 @pytest.mark.parametrize("field,value", [("plugin_lr", 0.0), ("plugin_lr", -1e-3), ("plugin_lr", float("nan")),

@@ -143,8 +143,9 @@ def test_accumulating_two_micro_batches_equals_one_batch_of_two(tmp_path):
     pa, pb = dict(hosts[0].named_parameters()), dict(hosts[1].named_parameters())
     for k in pa:
         torch.testing.assert_close(pa[k], pb[k], atol=1e-5, rtol=0)
-    # training happened: the code columns start at zero
-    assert float(rgbb.get_plugin(hosts[0]).code_stem.weight.detach().abs().sum()) > 0
+    # training happened: the code columns left their (seeded) start, which a fresh host of the same seed has
+    start = rgbb.get_plugin(build_host()).code_stem.weight.detach()
+    assert not torch.equal(rgbb.get_plugin(hosts[0]).code_stem.weight.detach(), start)
 
 
 class _DirectForwardWrapper(torch.nn.Module):

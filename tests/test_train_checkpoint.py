@@ -82,8 +82,9 @@ def test_resume_from_a_checkpoint_continues_with_identical_losses(tmp_path):
     straight.train()
     ckpt2 = tmp_path / "straight" / "checkpoint-2"
     assert (ckpt2 / ADAPTER_SUBDIR / "rgbb_config.json").is_file()
-    # the plugin moved before the checkpoint (its code columns start at zero), so a lost adapter would show
-    assert load_checkpoint_tensors(ckpt2, ("rgbb.code_stem",))["rgbb.code_stem.weight"].abs().sum() > 0
+    # the plugin moved before the checkpoint (away from the seeded start a fresh wrap has), so a lost adapter shows
+    start = rgbb.get_plugin(build_host()).code_stem.weight.detach()
+    assert not torch.equal(load_checkpoint_tensors(ckpt2, ("rgbb.code_stem",))["rgbb.code_stem.weight"], start)
 
     resumed_host = build_host()
     resumed = make_trainer(resumed_host, make_dataset(samples), str(tmp_path / "resumed"), callbacks=callbacks(),

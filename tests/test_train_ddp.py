@@ -12,6 +12,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+import spatiallm_rgbb as rgbb
+
+from ddp_worker import build_host
+
 WORKER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "ddp_worker.py")
 
 
@@ -48,4 +52,5 @@ def test_two_process_ddp_training_keeps_adapters_identical(tmp_path):
     assert set(a) == set(b) and any(k.startswith("rgbb.shift.") for k in a)
     for k in a:
         assert torch.equal(a[k], b[k]), k
-    assert a["rgbb.code_stem.weight"].abs().sum() > 0  # trained (starts at zero)
+    # trained: the code columns left the seeded start a fresh host of the same seed has
+    assert not torch.equal(a["rgbb.code_stem.weight"], rgbb.get_plugin(build_host()).code_stem.weight.detach())

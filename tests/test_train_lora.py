@@ -79,7 +79,7 @@ def test_lora_bundle_round_trip_gives_identical_logits_and_tokens(tmp_path):
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for p in model.parameters():
-            if p.requires_grad:  # LoRA B starts at zero and the code columns too: move everything saved
+            if p.requires_grad:  # LoRA B starts at zero: move everything saved
                 p.add_(torch.randn(p.shape, generator=g) * 0.05)
     bundle = save_lora_bundle(model, tmp_path / "bundle")
     meta = json.loads((bundle / "bundle.json").read_text())

@@ -14,8 +14,8 @@ AUC and average precision (AP). Variants:
 
 Two modes. ``joint`` (above; ``cfg.probe_steps`` > 0) asks whether a trained encoder can carry the code through its
 pooling. ``frozen`` (always, cheap) is a linear probe proper: the seeded encoder is frozen at its random
-initialisation, the wrapped variants' code columns start as a fresh wrap starts them (``RGBBConfig.code_init``
-"matched": uniform, with the RMS of the stem's own input columns), and only the linear head is trained (full batch,
+initialisation, the wrapped variants' code columns start like the stem's other input columns
+(``RGBBConfig.code_init="linear"``: uniform, bound 1/sqrt(stem inputs)), and only the linear head is trained (full batch,
 ``FROZEN_HEAD_STEPS`` AdamW steps on the cached tokens): does a random encoder's pooling keep the code linearly
 readable? Frozen rows are named ``frozen_<variant>`` (no ``rgbb_shift``: the shift starts at exactly zero).
 Every (mode, variant, seed) is cached in ``probe/runs/`` and reused while the probe fingerprint matches.
@@ -53,6 +53,7 @@ PROBE_VARIANTS = ("raw", "rgbb", "random_code", "rgbb_shift")
 PROBE_TARGETS = ("door", "window", "furniture")
 FROZEN_VARIANTS = ("raw", "rgbb", "random_code")
 FROZEN_HEAD_STEPS = 300
+FROZEN_CODE_INIT = "linear"  # a frozen encoder never moves the code columns: they must start non-zero
 _FURNITURE, _OPENING = GROUP_NAMES.index("furniture"), GROUP_NAMES.index("opening")
 Log = Callable[[str], None]
 
@@ -221,30 +222,32 @@ class ProbeTraining:
         head_lr: learning rate of the linear read-out (the consumer of the tokens).
         plugin_lr: learning rate of the plugin's parameters (code columns, shift); None: the config's rule
             (:func:`spatiallm_rgbb.train.plugin_learning_rate` with ``host_lr``).
-        code_init: ``RGBBConfig.code_init`` of the wrapped variants.
+        code_init: ``RGBBConfig.code_init`` of the wrapped variants (None: the config's default).
         log_every: steps between the recorded ``W_code`` norm / code-share values (0: none).
     """
 
     host_lr: float
     head_lr: float
     plugin_lr: Optional[float] = None
-    code_init: str = "matched"
+    code_init: Optional[str] = None
     log_every: int = 0
 
     @classmethod
     def from_bench(cls, cfg: BenchConfig) -> "ProbeTraining":
-        """The bench's probe: every parameter at ``cfg.probe_learning_rate`` (one shared lr), default start."""
+        """The bench's probe: encoder and head at ``cfg.probe_learning_rate``, the plugin at its config's rate (the
+        defaults a user gets: ``RGBBConfig.plugin_lr``), the default code start."""
         lr = float(cfg.probe_learning_rate)
-        return cls(host_lr=lr, head_lr=lr, plugin_lr=lr)
+        return cls(host_lr=lr, head_lr=lr)
 
 
-def _probe_model(variant: str, tokenizer, cfg: BenchConfig, seed: int, code_init: str = "matched"):
+def _probe_model(variant: str, tokenizer, cfg: BenchConfig, seed: int, code_init: Optional[str] = None):
     model = build_host("sonata", tokenizer, cfg, seed)
     torch.manual_seed(seed + 200_003)
+    start = {} if code_init is None else {"code_init": code_init}
     if variant in ("rgbb", "random_code"):
-        wrap(model, RGBBConfig(use_shift=False, code_init=code_init))
+        wrap(model, RGBBConfig(use_shift=False, **start))
     elif variant == "rgbb_shift":
-        wrap(model, RGBBConfig(code_init=code_init))
+        wrap(model, RGBBConfig(**start))
     elif variant != "raw":
         raise ValueError(f"unknown probe variant {variant!r}; expected one of {PROBE_VARIANTS}")
     return model
@@ -390,7 +393,7 @@ def summarize_probe(runs: Mapping[Tuple[str, int], Mapping[str, Any]]) -> Dict[s
 def frozen_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokenizer, cfg: BenchConfig) -> Dict[str, Any]:
     """The frozen-encoder linear probe of one (variant, seed) (module docstring); same return as :func:`train_probe`."""
     torch.set_num_threads(int(cfg.threads))
-    model = _probe_model(variant, tokenizer, cfg, seed)  # the default code start ("matched"): the code is non-zero
+    model = _probe_model(variant, tokenizer, cfg, seed, code_init=FROZEN_CODE_INIT)
     model.eval()
     capture = TokenCapture(model)
     ids = tokenizer("<|point_start|><|point_pad|><|point_end|>", add_special_tokens=False,
