@@ -65,12 +65,14 @@ def test_with_all_lambdas_zero_the_loss_is_exactly_the_hosts(host, prompt):
     rows = append_groups(s["rows"], s["groups"])
     torch.manual_seed(0)
     expected = _train_forward(host, prompt, [s["rows"]]).loss  # the unwrapped host, no code columns
-    rgbb.wrap(host, rgbb.RGBBConfig(lambda_ratio=0.0, lambda_budget=0.0, lambda_entropy=0.0, use_shift=False))
+    # zero-started code columns: the coloured input then gives the host's features, so the loss must be the host's
+    rgbb.wrap(host, rgbb.RGBBConfig(lambda_ratio=0.0, lambda_budget=0.0, lambda_entropy=0.0, use_shift=False,
+                                    code_init="zero"))
     torch.manual_seed(0)
     got = _train_forward(host, prompt, [rows]).loss
     assert torch.equal(got, expected)
     rgbb.unwrap(host)
-    rgbb.wrap(host, rgbb.RGBBConfig(lambda_ratio=0.0, lambda_budget=0.0, lambda_entropy=0.0))
+    rgbb.wrap(host, rgbb.RGBBConfig(lambda_ratio=0.0, lambda_budget=0.0, lambda_entropy=0.0, code_init="zero"))
     torch.manual_seed(0)
     terms_loss = _train_forward(host, prompt, [rows]).loss
     assert torch.equal(terms_loss.detach(), rgbb.last_loss_terms(host)["loss_ar"])
@@ -159,4 +161,6 @@ def test_alpha_is_read_live_and_frozen_fields_are_documented(host, prompt, scene
     with pytest.raises(ValueError, match="alpha must be finite"):
         cfg.alpha = float("inf")  # assignments are validated like the constructor
     reads = {name: read for name, (_, read) in rgbb.config.field_help().items()}
-    assert reads["alpha"] == "live" and reads["use_shift"] == "wrap" and set(reads.values()) <= {"live", "wrap", "set_trainable"}
+    assert reads["alpha"] == "live" and reads["use_shift"] == "wrap" and reads["code_init"] == "wrap"
+    assert reads["plugin_lr"] == reads["plugin_lr_ratio"] == "optimizer"
+    assert set(reads.values()) <= {"live", "wrap", "set_trainable", "optimizer"}
