@@ -264,3 +264,33 @@ def test_a_stage_less_encoders_single_scene_is_shifted_by_the_known_answer():
     with torch.no_grad():
         got = host.point_backbone({"feat": rows[:, 3:], "batch": torch.zeros(60, dtype=torch.long)})
     np.testing.assert_allclose(got.double().numpy(), h + 0.4 * (w @ deltas), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("call, what", [
+    (lambda bb, rows: bb(rows[:, 3:]), "got Tensor"),
+    (lambda bb, rows: bb({"coord": rows[:, 3:6]}), "got dict"),
+])
+def test_the_backbone_hook_refuses_a_call_without_an_input_dict_holding_feat(call, what):
+    host = _bare_host()
+    rgbb.wrap(host)
+    s = make_scene(50, seed=53)
+    with pytest.raises(TypeError, match=f"input dict holding 'feat'.*{what}"):
+        call(host.point_backbone, append_groups(s["rows"], s["groups"]))
+
+
+def test_a_nan_outside_the_code_columns_is_the_hosts_matter_not_a_code_error(host, prompt):
+    """Only a NaN in the 3 code columns of a non-padding row is refused; a NaN in the host's own columns (here xyz)
+    passes the check and the host drops that row as it always does."""
+    rgbb.wrap(host)
+    s = make_scene(120, seed=54)
+    rows = append_groups(s["rows"], s["groups"])
+    broken = rows.clone()
+    broken[7, 4] = float("nan")  # y of one point, its code intact
+    with torch.no_grad():
+        got = host(**prompt, point_clouds=broken[None], labels=prompt["input_ids"].clone())
+        expected = host(**prompt, point_clouds=torch.cat([rows[:7], rows[8:]])[None], labels=prompt["input_ids"].clone())
+    torch.testing.assert_close(got.logits, expected.logits, atol=0, rtol=0)
+    bad_code = rows.clone()
+    bad_code[7, -1] = float("nan")
+    with pytest.raises(ValueError, match="1 rows have NaN in the code columns"):
+        host(**prompt, point_clouds=bad_code[None])

@@ -47,7 +47,7 @@ TESTS = ROOT / "tests"
 # module name -> (file, test files run for its mutants, fastest / most telling first)
 METHOD_TESTS = ["tests/test_method_known_answers.py", "tests/test_hooks_known_answers.py", "tests/test_shift_and_loss.py"]
 HOOK_TESTS = ["tests/test_hooks_known_answers.py", "tests/test_feature_hook.py", "tests/test_shift_and_loss.py",
-              "tests/test_wrap.py", "tests/test_prototype_passes.py"]
+              "tests/test_wrap.py", "tests/test_prototype_passes.py", "tests/test_registry_and_swap.py"]
 IO_TESTS = ["tests/test_adapter_io.py", "tests/test_adapter_fixture.py", "tests/test_bad_inputs_api.py"]
 EVAL_TESTS = ["tests/test_eval_iou.py", "tests/test_eval_thresholds.py", "tests/test_eval_metrics.py"]
 MODULES: Dict[str, Tuple[str, List[str]]] = {
