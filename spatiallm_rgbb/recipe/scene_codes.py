@@ -4,7 +4,8 @@ A record of ``create_dataset``'s ShareGPT json has a human turn with ``<point_cl
 ``<|layout_s|>{layout}<|layout_e|>`` (SpatialLM's language, metres, the frame of the PLY) and
 ``point_clouds: ["pcd/<id>.ply"]``. The groups of its points (0 other, 1 furniture, 2 wall, 3 opening) come from
 
-* ``oracle``: :func:`spatiallm_rgbb.data.oracle.oracle_from_text` on the gpt turn's layout and the points as read;
+* ``oracle``: :func:`spatiallm_rgbb.data.oracle.oracle_labels` on the gpt turn's layout (less the boxes SpatialLM
+  drops from the target) and the points as read;
 * ``labels``: ``<dataset>/labels/<id>.npy`` beside ``<dataset>/pcd/<id>.ply`` (one group id 0..3 or one class name
   per point, in the PLY's vertex order);
 * ``none``: every point other (a black code).
@@ -55,12 +56,15 @@ def oracle_groups_from_text(points: np.ndarray, text: str, where: str,
     """(N,) int64 oracle groups of ``points`` (N, 3) metres from SpatialLM layout text in metres.
 
     The text is parsed strictly: a line the parser cannot read raises (naming ``where`` and the line), since the
-    model would silently train on codes that miss that entity.
+    model would silently train on codes that miss that entity. Boxes SpatialLM drops from the target (at most 100
+    points inside the box grown by 0.15 m, :func:`spatiallm_rgbb.data.augment.drop_sparse_boxes`, counted here on
+    the points as read) colour nothing, so the code never names furniture the target does not hold.
     """
+    from ..data.augment import drop_sparse_boxes
     from ..data.oracle import oracle_labels
     from ..layout import Layout
 
-    layout = Layout.from_text(text, source=where, strict=True)
+    layout = drop_sparse_boxes(Layout.from_text(text, source=where, strict=True), points)
     kwargs = {} if box_margin is None else {"box_margin": float(box_margin)}
     return oracle_labels(points, layout, where=where, **kwargs).groups
 
