@@ -47,7 +47,7 @@ from .decode import decode_to_layout
 from .evaluate import evaluate_predictions
 from .hosts import build_host
 from .io import write_json, write_text
-from .probe import TokenCapture
+from .probe import TokenCapture, auc_score, voxel_targets
 from .readout_head import (
     ReadoutHead, SceneTargets, decode_output, layout_targets, rotate_targets, set_loss, translate_targets,
 )
@@ -73,9 +73,11 @@ READOUT_COMPARISONS = (
     ("random_code", "raw", "random code vs raw input"),
 )
 HONESTY_METRICS = ("corr_wall_f1@0.25", "corr_door_f1@0.25", "corr_window_f1@0.25", "corr_door_f1@0.5",
-                   "corr_window_f1@0.5", "corr_opening_miss@0.25", "door_f1@0.25", "window_f1@0.25")
-READOUT_VERSION = 1  # bump when the head, its loss, decoding or the training loop change (invalidates cached runs)
+                   "corr_window_f1@0.5", "corr_opening_miss@0.25", "door_f1@0.25", "window_f1@0.25",
+                   "token_auc_door", "token_auc_window")
+READOUT_VERSION = 2  # bump when the head, its loss, decoding or the training loop change (invalidates cached runs)
 WARMUP_STEPS = 30
+PARTS = ("wall_exist", "wall_l1", "open_cls", "open_l1", "token")
 MAX_SHIFT_M = 1.0
 Log = Callable[[str], None]
 
@@ -121,7 +123,9 @@ def readout_scenes(records: Sequence, cfg: BenchConfig, split: str) -> List[Dict
         offset = np.asarray(pre.offset, dtype=np.float64)
         shifted = loaded.layout.copy()
         shifted.translate(-offset)
+        voxel = voxel_targets(loaded, cfg)
         out.append({"id": rec.scene_id, "rows": torch.as_tensor(pre.point_cloud, dtype=torch.float32),
+                    "row_labels": torch.as_tensor(np.stack([voxel["door"], voxel["window"]], axis=1)),
                     "rows_random": torch.as_tensor(rnd.point_cloud, dtype=torch.float32),
                     "targets": layout_targets(shifted), "offset": offset,
                     "thickness": [float(w.thickness) for w in loaded.layout.walls]})
@@ -170,7 +174,8 @@ def token_of_row(capture: TokenCapture, n_rows: int) -> torch.Tensor:
 
 
 def encode(model, capture: TokenCapture, rows: torch.Tensor, device: torch.device) -> Tuple[torch.Tensor, torch.Tensor]:
-    """The scene's point tokens (the projector's input) and each token's position (the mean xyz of its rows)."""
+    """The scene's point tokens (the projector's input), each token's position (the mean xyz of its rows) and
+    each row's token."""
     capture.reset()
     if is_wrapped(model):
         get_plugin(model).state.scene_stats.clear()
@@ -181,7 +186,13 @@ def encode(model, capture: TokenCapture, rows: torch.Tensor, device: torch.devic
     n = tokens.shape[0]
     sums = torch.zeros(n, 3, device=device).index_add_(0, index, rows[:, 3:6].float())
     counts = torch.zeros(n, device=device).index_add_(0, index, torch.ones(len(index), device=device))
-    return tokens, sums / counts.clamp_min(1.0)[:, None]
+    return tokens, sums / counts.clamp_min(1.0)[:, None], index
+
+
+def token_targets(index: torch.Tensor, n_tokens: int, row_labels: torch.Tensor) -> torch.Tensor:
+    """(n_tokens, 2) door / window per token: any of its rows (the probe's rule)."""
+    out = torch.zeros(n_tokens, row_labels.shape[1], device=index.device)
+    return out.index_add_(0, index, row_labels.to(index.device).float()).clamp_(max=1.0)
 
 
 def readout_model(variant_name: str, tokenizer, cfg: BenchConfig, seed: int):
@@ -270,6 +281,8 @@ def train_readout(variant_name: str, seed: int, train: Sequence, test: Sequence,
     steps = int(cfg.readout_steps)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, steps))
     params = [p for g in opt.param_groups for p in g["params"]]
+    rate = np.mean(np.concatenate([s["row_labels"].numpy() for s in train]), axis=0) if train else np.ones(2)
+    pos_weight = torch.as_tensor(np.clip((1 - rate) / np.maximum(rate, 1e-4), 1.0, 100.0), dtype=torch.float32)
     rng = np.random.default_rng([int(seed), 9_101])
     order = np.concatenate([rng.permutation(len(train)) for _ in range(steps // max(1, len(train)) + 1)])
     plugin_cfg = get_plugin(model).config if is_wrapped(model) else None
@@ -287,9 +300,10 @@ def train_readout(variant_name: str, seed: int, train: Sequence, test: Sequence,
         if cfg.readout_augment:
             rows, targets = augment_rows(rows, targets, rng, cfg.num_bins)
         with _autocast(dev):
-            tokens, coords = encode(model, capture, rows, dev)
+            tokens, coords, index = encode(model, capture, rows, dev)
             out = head(tokens, coords)
-        loss, parts = set_loss(out, targets)
+        labels = token_targets(index, tokens.shape[0], scene["row_labels"])
+        loss, parts = set_loss(out, targets, labels, pos_weight)
         if shift:
             terms = regularizer_terms(get_plugin(model).state.scene_stats, plugin_cfg.eps)
             if terms is not None:
@@ -299,11 +313,10 @@ def train_readout(variant_name: str, seed: int, train: Sequence, test: Sequence,
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         sched.step()
-        window.append([float(loss.detach())] + [parts[k] for k in ("wall_exist", "wall_l1", "open_cls", "open_l1")])
+        window.append([float(loss.detach())] + [parts[k] for k in PARTS])
         if (step + 1) % 50 == 0 or step + 1 == steps:
             m = np.mean(window, axis=0)
-            curve.append({"step": step + 1, "loss": float(m[0]), "wall_exist": float(m[1]), "wall_l1": float(m[2]),
-                          "open_cls": float(m[3]), "open_l1": float(m[4])})
+            curve.append({"step": step + 1, "loss": float(m[0]), **{k: float(v) for k, v in zip(PARTS, m[1:])}})
             window = []
             if (step + 1) % 200 == 0:
                 log(f"[readout {variant_name} seed {seed}] step {step + 1}/{steps} loss {m[0]:.3f} "
@@ -312,18 +325,22 @@ def train_readout(variant_name: str, seed: int, train: Sequence, test: Sequence,
     thickness = float(np.mean([t for s in train for t in s["thickness"]])) if train else 0.2
     model.eval()
     head.eval()
-    answers = []
+    answers, scores, token_y = [], [], []
     with torch.no_grad():
         for scene in test:
             rows = scene[rows_key] if keep_code else scene["rows"][:, :9]
             with _autocast(dev):
-                tokens, coords = encode(model, capture, rows, dev)
+                tokens, coords, index = encode(model, capture, rows, dev)
                 out = head(tokens, coords)
+            scores.append(out["token_logits"].float().cpu().numpy())
+            token_y.append(token_targets(index, tokens.shape[0], scene["row_labels"]).cpu().numpy() > 0.5)
             layout = decode_output(out, thickness)
             layout.translate(scene["offset"])
             answers.append(training_layout_text(layout, scene["offset"], cfg.num_bins))
     capture.remove()
-    return {"answers": answers, "train_s": train_s, "steps": steps, "curve": curve,
+    sc, ty = (np.concatenate(scores), np.concatenate(token_y)) if scores else (np.zeros((0, 2)), np.zeros((0, 2)))
+    token_auc = {name: auc_score(sc[:, j], ty[:, j]) for j, name in enumerate(("door", "window"))}
+    return {"answers": answers, "train_s": train_s, "steps": steps, "curve": curve, "token_auc": token_auc,
             "final_loss": curve[-1]["loss"] if curve else None, "code_usage": code_usage(model),
             "lr_groups": [float(g["initial_lr"]) if "initial_lr" in g else float(g["lr"]) for g in opt.param_groups],
             "device": str(dev)}
@@ -404,6 +421,7 @@ def readout_worker(payload: Mapping[str, Any]) -> Dict[str, Any]:
     from .prepare import gt_dir_of
 
     summary, _ = evaluate_predictions(paths["meta"], gt_dir_of(cfg), pred)
+    summary.update({f"token_auc_{k}": v for k, v in res["token_auc"].items()})
     data = {"readout_fingerprint": readout_fingerprint(cfg, device, variant), "variant": variant, "seed": seed,
             "metrics": summary, **res}
     write_json(_run_file(cfg, variant, seed), data)

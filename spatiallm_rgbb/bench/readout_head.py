@@ -19,11 +19,18 @@ door there). The token positions are given to the head for every variant alike: 
 locate the walls but cannot tell a door from the wall around it; only what the encoder writes into the token
 features can.
 
+Openings get one more path, since a door is a few tokens among hundreds: a per-token classifier on the memory
+(does the token hold points of a door / of a window, supervised with the annotation, the probe's targets) whose
+log-probability of "opening" is added to the opening queries' cross-attention logits, so the opening queries pool
+the tokens the classifier marks. The classifier sees only what the token features and positions carry, the same
+for every variant: on raw tokens of invisible openings it has nothing to go on.
+
 Training targets are matched to the slots by the Hungarian algorithm (``scipy.optimize.linear_sum_assignment``):
 walls by the L1 distance of their corners (the cheaper of the two corner orders) and of bottom / height, minus the
 slot's existence probability; openings by the L1 distance of centre and size, minus the slot's probability of the
 target's class. Loss: binary cross-entropy of wall existence over all slots, cross-entropy of the opening class over
-all slots (the ``none`` class weighted ``NONE_WEIGHT``), L1 of the matched slots' geometry (metres).
+all slots (the ``none`` class weighted ``NONE_WEIGHT``), L1 of the matched slots' geometry (metres), and the
+token classifier's class-balanced binary cross-entropy.
 """
 
 from __future__ import annotations
@@ -115,10 +122,12 @@ class _Layer(nn.Module):
         self.cross_attn = nn.MultiheadAttention(d, heads, batch_first=True)
         self.mlp = nn.Sequential(nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, d))
 
-    def forward(self, q: torch.Tensor, mem: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, q: torch.Tensor, mem: torch.Tensor, bias: Optional[torch.Tensor] = None
+                ) -> Tuple[torch.Tensor, torch.Tensor]:
         h = self.norm_self(q)
         q = q + self.self_attn(h, h, h, need_weights=False)[0]
-        attn, weights = self.cross_attn(self.norm_cross(q), mem, mem, need_weights=True, average_attn_weights=True)
+        attn, weights = self.cross_attn(self.norm_cross(q), mem, mem, attn_mask=bias, need_weights=True,
+                                        average_attn_weights=True)
         q = q + attn
         q = q + self.mlp(self.norm_mlp(q))
         return q, weights
@@ -143,6 +152,7 @@ class ReadoutHead(nn.Module):
         self.pos_proj = nn.Linear(3 * 2 * _FOURIER, width)
         self.queries = nn.Parameter(torch.randn(self.n_wall + self.n_open, width) * 0.5)
         self.layers = nn.ModuleList(_Layer(width, heads) for _ in range(int(layers)))
+        self.token_cls = nn.Linear(width, 2)  # per token: holds a door / a window (auxiliary, module docstring)
         self.out_norm = nn.LayerNorm(width)
         self.wall_out = nn.Linear(width, 1 + 4 + 2)
         self.open_out = nn.Linear(width, len(OPENING_CLASSES) + 3 + 2)
@@ -160,10 +170,14 @@ class ReadoutHead(nn.Module):
         height``, ``open_logits`` (Qo, 3), ``open_geom`` (Qo, 5) ``x, y, z, width, height`` (metres, float32)."""
         c = coords.float() / SCALE_M
         mem = self.token_proj(self.token_norm(tokens.float())) + self.pos_proj(fourier(c))
+        token_logits = self.token_cls(mem).float()  # (N, 2) door, window
+        opening = F.logsigmoid(token_logits.max(dim=1).values)  # (N,) log P(token holds an opening)
+        bias = torch.zeros(self.n_wall + self.n_open, mem.shape[0], device=mem.device, dtype=torch.float32)
+        bias = torch.cat([bias[: self.n_wall], bias[self.n_wall:] + opening[None]], dim=0)
         q = self.queries[None]
         weights = None
         for layer in self.layers:
-            q, weights = layer(q, mem[None])
+            q, weights = layer(q, mem[None], bias)
         ref = (weights[0].float() @ c) * SCALE_M  # (Q, 3) attention-pooled token position, metres
         h = self.out_norm(q[0]).float()
         w = self.wall_out(h[: self.n_wall])
@@ -175,7 +189,7 @@ class ReadoutHead(nn.Module):
         centre = oref + o[:, k:k + 3] * (SCALE_M / 4)
         size = F.softplus(self.open_prior + o[:, k + 3:k + 5], beta=4.0)
         return {"wall_logit": w[:, 0], "wall_geom": wall_geom, "open_logits": o[:, :k],
-                "open_geom": torch.cat([centre, size], dim=1)}
+                "open_geom": torch.cat([centre, size], dim=1), "token_logits": token_logits}
 
 
 # ============================================================================================== matching
@@ -211,8 +225,10 @@ def match_openings(out: Dict[str, torch.Tensor], geom: torch.Tensor, cls: torch.
     return hungarian(cost.cpu().numpy())
 
 
-def set_loss(out: Dict[str, torch.Tensor], target: SceneTargets) -> Tuple[torch.Tensor, Dict[str, float]]:
-    """The head's loss for one scene (module docstring) and its parts (floats)."""
+def set_loss(out: Dict[str, torch.Tensor], target: SceneTargets, token_labels: Optional[torch.Tensor] = None,
+             pos_weight: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, Dict[str, float]]:
+    """The head's loss for one scene (module docstring) and its parts (floats); with ``token_labels`` ((N, 2)
+    door / window per token) the auxiliary token term (binary cross-entropy, ``pos_weight`` per class) is added."""
     dev = out["wall_logit"].device
     walls = torch.as_tensor(target.walls, dtype=torch.float32, device=dev)
     geom = torch.as_tensor(target.openings, dtype=torch.float32, device=dev)
@@ -241,6 +257,11 @@ def set_loss(out: Dict[str, torch.Tensor], target: SceneTargets) -> Tuple[torch.
         l_open = out["open_geom"].sum() * 0.0
     loss = l_exist + l_wall + l_cls + l_open
     parts = {"wall_exist": l_exist, "wall_l1": l_wall, "open_cls": l_cls, "open_l1": l_open}
+    if token_labels is not None:
+        l_tok = F.binary_cross_entropy_with_logits(out["token_logits"].float(), token_labels.float().to(dev),
+                                                   pos_weight=None if pos_weight is None else pos_weight.to(dev))
+        loss = loss + l_tok
+        parts["token"] = l_tok
     return loss, {k: float(v.detach()) for k, v in parts.items()}
 
 

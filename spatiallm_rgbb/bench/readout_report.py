@@ -19,7 +19,8 @@ VARIANT_LABELS = {
 TABLE = (("corr_wall_f1@0.25", "Wall F1c@.25"), ("corr_wall_f1@0.5", "Wall F1c@.5"),
          ("corr_door_f1@0.25", "Door F1c@.25"), ("corr_door_f1@0.5", "Door F1c@.5"),
          ("corr_window_f1@0.25", "Win F1c@.25"), ("corr_window_f1@0.5", "Win F1c@.5"),
-         ("corr_opening_miss@0.25", "Opening Missc@.25"), ("corr_layout_miss@0.25", "Layout Missc@.25"))
+         ("corr_opening_miss@0.25", "Opening Missc@.25"), ("corr_layout_miss@0.25", "Layout Missc@.25"),
+         ("token_auc_door", "Door-token AUC"), ("token_auc_window", "Window-token AUC"))
 OFFICIAL = (("wall_f1@0.25", "Wall F1@.25"), ("wall_f1@0.5", "Wall F1@.5"), ("door_f1@0.25", "Door F1@.25"),
             ("door_f1@0.5", "Door F1@.5"), ("window_f1@0.25", "Win F1@.25"), ("window_f1@0.5", "Win F1@.5"),
             ("opening_miss@0.25", "Opening Miss@.25"), ("layout_miss@0.25", "Layout Miss@.25"))
@@ -78,7 +79,9 @@ def readout_markdown(result: Mapping[str, Any]) -> str:
         "## Corrected protocol (unsigned plane distance; the official test matches a parallel wall at any distance)",
         "",
         "Mean ± sample std over seeds (n = seeds). F1 per class averaged over the scenes with a prediction or a "
-        "ground truth of that class; Miss@.25: share of ground-truth elements unmatched at IoU 0.25.",
+        "ground truth of that class; Miss@.25: share of ground-truth elements unmatched at IoU 0.25. Token AUC: the "
+        "head's own per-token door / window classifier on the held-out tokens (the probe's measure, here trained "
+        "with the set head).",
         "",
         *_table(result, TABLE),
         "",
