@@ -10,8 +10,11 @@ reads the field:
 - ``"optimizer"``: when the optimizer is built (:func:`spatiallm_rgbb.train.create_rgbb_optimizer`, the ``train``
   command): the plugin's own parameter group and its learning rate.
 
-Every value is validated in one place, :func:`check_field`, on construction AND on every later assignment, and
-:meth:`RGBBConfig.from_saved` applies the same checks to a saved file (naming the file).
+Each field is declared once: its type is its annotation (``float``, ``Optional[int]``, a ``Literal`` of choices),
+its default, help, read time and, for a number, its range (``metadata["check"]``: ``">=0"``, ``">0"``, ``">=1"``)
+are its ``field(...)``. Every value is validated in one place, :func:`check_field` (which reads those), on
+construction AND on every later assignment, and :meth:`RGBBConfig.from_saved` applies the same checks to a saved
+file (naming the file).
 """
 
 from __future__ import annotations
@@ -19,8 +22,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import typing
 from dataclasses import dataclass, field
-from typing import Any, Dict, Literal, Mapping, Optional, Tuple
+from typing import Any, Dict, Literal, Mapping, Optional, Tuple, Union
 
 __all__ = ["ConfigTypeError", "FORMAT1_REQUIRED_FIELDS", "LEGACY_FIELDS", "RGBBConfig", "check_field", "field_help"]
 
@@ -43,34 +47,6 @@ FORMAT1_REQUIRED_FIELDS: Tuple[str, ...] = (
 LEGACY_FIELDS: Tuple[str, ...] = ("extra",)
 
 
-def _f(default: Any, help: str, read: str) -> Any:
-    return field(default=default, metadata={"help": help, "read": read})
-
-
-# (kind, extra) per field: kinds float / bool / int / str / literal; extra holds the range or the choices
-_SPECS: Dict[str, Tuple[str, Any]] = {
-    "alpha": ("float", ">=0"),
-    "lambda_ratio": ("float", ">=0"),
-    "lambda_budget": ("float", ">=0"),
-    "lambda_entropy": ("float", ">=0"),
-    "eps": ("float", ">0"),
-    "use_shift": ("bool", None),
-    "delta_hidden": ("int", ">=1"),
-    "router_hidden": ("int", ">=1"),
-    "aux_hidden": ("int", ">=1"),
-    "backbone_adapter": ("str", None),
-    "backbone_attr": ("str", None),
-    "projector_attr": ("str", None),
-    "stem_path": ("optional_str", None),
-    "prototype_passes": ("literal", ("auto", "batched", "separate")),
-    "prototype_grad": ("literal", ("auto", "always", "never")),
-    "prototype_point_budget": ("optional_int", ">=1"),
-    "prototype_seed": ("int", ">=0"),
-    "train_code_stem": ("bool", None),
-    "code_init": ("literal", ("matched", "linear", "zero")),
-    "plugin_lr": ("optional_float", ">0"),
-    "plugin_lr_ratio": ("optional_float", ">0"),
-}
 
 
 def _number(name: str, value: Any, integral: bool) -> Any:
@@ -93,8 +69,37 @@ def _in_range(name: str, value: Any, rule: Optional[str]) -> None:
         raise ValueError(f"RGBBConfig.{name} must be {op} {bound:g}, got {value!r}")
 
 
+def _f(default: Any, help: str, read: str, check: Optional[str] = None) -> Any:
+    """A field: its default, help text, when it is read, and (numbers) its range rule (``">=0"``, ``">0"``,
+    ``">=1"``); its type is the annotation, declared once."""
+    meta = {"help": help, "read": read}
+    if check is not None:
+        meta["check"] = check
+    return field(default=default, metadata=meta)
+
+
+def _kind(annotation: Any) -> Tuple[str, bool, Tuple[Any, ...]]:
+    """``(kind, optional, choices)`` of a field's annotation: kind bool / int / float / str / literal."""
+    optional = False
+    if typing.get_origin(annotation) is Union:
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        optional, annotation = True, args[0]
+    if typing.get_origin(annotation) is Literal:
+        return "literal", optional, typing.get_args(annotation)
+    kinds = {bool: "bool", int: "int", float: "float", str: "str"}
+    if annotation not in kinds:
+        raise TypeError(f"RGBBConfig: unsupported field type {annotation!r}")
+    return kinds[annotation], optional, ()
+
+
+_SPECS: Dict[str, Tuple[str, bool, Tuple[Any, ...], Optional[str]]] = {}  # filled below from the annotations
+
+
 def check_field(name: str, value: Any) -> Any:
     """Validate one field; returns the value normalised (ints stay ints, numbers given for floats become float).
+
+    The rule comes from the field's own declaration: its annotation (the type) and ``metadata["check"]`` (the
+    range of a number).
 
     Raises:
         ConfigTypeError: (a TypeError and a ValueError) wrong type (e.g. ``use_shift="no"``, ``alpha="0.1"``, ``prototype_point_budget=2.5``).
@@ -102,24 +107,22 @@ def check_field(name: str, value: Any) -> Any:
     """
     if name not in _SPECS:
         raise ValueError(f"unknown RGBBConfig field {name!r}; known fields: {sorted(_SPECS)}")
-    kind, extra = _SPECS[name]
+    kind, optional, choices, rule = _SPECS[name]
+    if value is None and optional:
+        return None
     if kind == "bool":
         if not isinstance(value, bool):
             raise ConfigTypeError(f"RGBBConfig.{name} must be True or False, got {type(value).__name__} {value!r}")
         return value
-    if kind in ("str", "optional_str", "literal"):
-        if value is None and kind == "optional_str":
-            return None
+    if kind in ("str", "literal"):
         if not isinstance(value, str) or not value:
-            expected = "a non-empty string or None" if kind == "optional_str" else "a non-empty string"
+            expected = "a non-empty string or None" if optional else "a non-empty string"
             raise ConfigTypeError(f"RGBBConfig.{name} must be {expected}, got {type(value).__name__} {value!r}")
-        if kind == "literal" and value not in extra:
-            raise ValueError(f"RGBBConfig.{name} must be one of {list(extra)}, got {value!r}")
+        if kind == "literal" and value not in choices:
+            raise ValueError(f"RGBBConfig.{name} must be one of {list(choices)}, got {value!r}")
         return value
-    if kind in ("optional_int", "optional_float") and value is None:
-        return None
-    out = _number(name, value, integral=kind in ("int", "optional_int"))
-    _in_range(name, out, extra)
+    out = _number(name, value, integral=kind == "int")
+    _in_range(name, out, rule)
     return out
 
 
@@ -131,19 +134,19 @@ class RGBBConfig:
     """
 
     alpha: float = _f(0.1, "residual scale of the semantic shift, h' = h + alpha * sum_k w_k delta_k (fixed, not "
-                      "learned); >= 0", "live")
+                      "learned); >= 0", "live", check=">=0")
     lambda_ratio: float = _f(0.01, "weight of KL(p_gt || p_hat), the auxiliary ratio head against the point-count "
-                             "ratio; >= 0", "live")
+                             "ratio; >= 0", "live", check=">=0")
     lambda_budget: float = _f(0.01, "weight of ||w_bar - p_gt||^2, the mean routing mass against the point-count "
-                              "ratio; >= 0", "live")
+                              "ratio; >= 0", "live", check=">=0")
     lambda_entropy: float = _f(0.001, "weight of the routing entropy H(w), subtracted from the loss (maximised); "
-                               ">= 0", "live")
-    eps: float = _f(1e-6, "numerical stabiliser inside log(w + eps) of the entropy; > 0", "live")
+                               ">= 0", "live", check=">=0")
+    eps: float = _f(1e-6, "numerical stabiliser inside log(w + eps) of the entropy; > 0", "live", check=">0")
     use_shift: bool = _f(True, "build and apply the routed semantic shift; False keeps only the input code (the "
                          "paper's raw + RGBB, no shift variant) and adds no regularizers", "wrap")
-    delta_hidden: int = _f(64, "hidden width of each per-group delta MLP phi_k", "wrap")
-    router_hidden: int = _f(128, "hidden width of the token router r", "wrap")
-    aux_hidden: int = _f(32, "hidden width of the auxiliary ratio head g", "wrap")
+    delta_hidden: int = _f(64, "hidden width of each per-group delta MLP phi_k", "wrap", check=">=1")
+    router_hidden: int = _f(128, "hidden width of the token router r", "wrap", check=">=1")
+    aux_hidden: int = _f(32, "hidden width of the auxiliary ratio head g", "wrap", check=">=1")
     backbone_adapter: str = _f("auto", "a registered backbone adapter name "
                                "(spatiallm_rgbb.adapters.registered_adapters()) or 'auto' to detect it from the "
                                "encoder's structure", "wrap")
@@ -162,8 +165,8 @@ class RGBBConfig:
                                        "code columns learn from the main pass only", "live")
     prototype_point_budget: Optional[int] = _f(None, "opt-in approximate prototypes: at most this many points per "
                                                "group and scene enter the filtered passes (a seeded random "
-                                               "choice); None (default) is exact", "live")
-    prototype_seed: int = _f(0, "seed of the prototype_point_budget choice; >= 0", "live")
+                                               "choice); None (default) is exact", "live", check=">=1")
+    prototype_seed: int = _f(0, "seed of the prototype_point_budget choice; >= 0", "live", check=">=0")
     train_code_stem: bool = _f(True, "whether the stem's 3 code columns train; False keeps them fixed (zero for a "
                                "new adapter, the saved values for a loaded one): the code then acts only through "
                                "the class-filtered passes and the shift, and with a frozen encoder nothing "
@@ -176,9 +179,9 @@ class RGBBConfig:
                              "loaded adapter keeps its saved values", "wrap")
     plugin_lr: Optional[float] = _f(1e-3, "learning rate of the plugin's own optimizer group (code columns, shift, "
                                     "ratio head) in spatiallm_rgbb.train.create_rgbb_optimizer and the train "
-                                    "command; None: the host's learning rate; > 0", "optimizer")
+                                    "command; None: the host's learning rate; > 0", "optimizer", check=">0")
     plugin_lr_ratio: Optional[float] = _f(None, "when set, the plugin group's learning rate is this multiple of the "
-                                          "host's learning rate and plugin_lr is not used; > 0", "optimizer")
+                                          "host's learning rate and plugin_lr is not used; > 0", "optimizer", check=">0")
 
     def __setattr__(self, name: str, value: Any) -> None:
         super().__setattr__(name, check_field(name, value))
@@ -220,6 +223,10 @@ class RGBBConfig:
             return cls.from_dict(values)
         except (TypeError, ValueError) as err:
             raise ValueError(f"{source}: field 'rgbb_config' is invalid: {err}") from None
+
+
+_HINTS = typing.get_type_hints(RGBBConfig)
+_SPECS.update({f.name: (*_kind(_HINTS[f.name]), f.metadata.get("check")) for f in dataclasses.fields(RGBBConfig)})
 
 
 def _json_type(value: Any) -> str:
