@@ -152,6 +152,18 @@ def test_code_stem_term_is_code_times_w_code_transposed():
     torch.testing.assert_close(got, expected.double(), atol=0, rtol=0)
 
 
+def test_code_term_share_is_the_rms_ratio_over_the_coloured_points():
+    from spatiallm_rgbb.method import code_term_share
+
+    term = torch.tensor([[3.0, 4.0], [100.0, 100.0], [0.0, 1.0]])
+    base = torch.tensor([[1.0, 1.0], [7.0, 7.0], [2.0, 2.0]])
+    codes = torch.tensor([[1.0, 0, 0], [0, 0, 0], [0, 0, 0.5]])  # the black middle row does not count
+    # sqrt((9 + 16 + 0 + 1) / (1 + 1 + 4 + 4)) = sqrt(2.6)
+    assert float(code_term_share(term, base, codes)) == pytest.approx(math.sqrt(2.6), rel=1e-6)
+    assert float(code_term_share(term, base, torch.zeros(3, 3))) == 0.0
+    assert float(code_term_share(term, torch.zeros(3, 2), codes)) == pytest.approx(math.sqrt(26 / 1e-24), rel=1e-5)
+
+
 # ------------------------------------------------------------------------------------------------ prototypes
 def test_mean_pool_averages_each_subset_and_leaves_empty_ones_zero():
     feats = torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0], [10.0, -10.0], [0.0, 1.0], [7.0, 8.0]])

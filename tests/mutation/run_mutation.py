@@ -389,6 +389,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--explained", type=Path, default=Path(__file__).with_name("equivalent.md"),
                         help="survivors explained as equivalent (markdown table rows)")
     parser.add_argument("--verbose", action="store_true", help="show pytest's output")
+    parser.add_argument("--no_baseline", action="store_true", help="skip the unmutated run of the targeted tests")
     parser.add_argument("--int_constants", action="store_true", help="also nudge integer constants (+1)")
     parser.add_argument("--sample", type=int, default=None,
                         help="at most this many mutants per module, a seeded choice (the score is then over the sample)")
@@ -423,7 +424,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     _preimport()
     started = time.monotonic()
     baseline: Dict[str, float] = {}
-    for module in args.modules:  # the unmutated code must pass its targeted tests
+    for module in ([] if args.no_baseline else args.modules):  # the unmutated code must pass its targeted tests
         status, seconds = run_one(None, MODULES[module][1], args.timeout * 2, quiet=not args.verbose)
         if status != "survived":
             print(f"baseline: the targeted tests of {module} fail without a mutant ({status}); fix them first")
