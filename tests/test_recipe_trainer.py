@@ -1,7 +1,7 @@
 """The trainer subclass ``spatiallm-rgbb train`` puts in place of SpatialLM's ``CustomSeq2SeqTrainer``, here on
 its base class ``transformers.Seq2SeqTrainer`` (real Trainer, the project's reference host; no SpatialLM needed):
 RGBB terms logged, the adapter and the complete marker in every checkpoint, the adapter beside the final model,
-the plugin's parameters in their own optimizer group when ``spatiallm_rgbb.train.optim`` exists."""
+the plugin's parameters in their own optimizer group at the config's ``plugin_lr``."""
 
 from __future__ import annotations
 
@@ -45,8 +45,5 @@ def test_trainer_subclass_saves_adapters_marks_checkpoints_and_logs(tmp_path, to
     groups = [{id(p) for p in g["params"]} for g in trainer.optimizer.param_groups]
     covered = set().union(*groups)
     assert plugin_ids <= covered  # every plugin parameter is optimised
-    try:
-        import spatiallm_rgbb.train.optim  # noqa: F401
-    except ImportError:
-        return
-    assert any(g and g <= plugin_ids for g in groups), "the plugin's parameters get their own group"
+    plugin_groups = [g for g, ids in zip(trainer.optimizer.param_groups, groups) if ids and ids <= plugin_ids]
+    assert plugin_groups and {g["initial_lr"] for g in plugin_groups} == {host.rgbb.config.plugin_lr}

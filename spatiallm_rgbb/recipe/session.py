@@ -59,11 +59,11 @@ def rgbb_trainer_class(base: type) -> type:
             self.add_callback(CompleteCheckpointCallback())  # last: after every other on_save
 
         def create_optimizer(self):
+            """The Trainer's optimizer (``args.optim``) over the host's groups at ``learning_rate`` and the plugin's
+            at the ``rgbb:`` block's ``plugin_lr`` / ``plugin_lr_ratio`` (SpatialLM's scheduler scales both)."""
             if self.optimizer is None:
-                try:
-                    from ..train.optim import create_rgbb_optimizer
-                except ImportError:  # an older plugin without the optimizer groups: the Trainer's one group
-                    return super().create_optimizer()
+                from ..train.optim import create_rgbb_optimizer
+
                 self.optimizer = create_rgbb_optimizer(self.model, self.args)
             return self.optimizer
 
