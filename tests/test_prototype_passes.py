@@ -30,6 +30,7 @@ def _input(rows):
 
 
 def _prototypes(host, rows, **cfg):
+    torch.manual_seed(0)  # the same plugin weights for every wrap (code_init draws the code columns)
     rgbb.wrap(host, rgbb.RGBBConfig(**cfg))
     plugin = rgbb.get_plugin(host)
     captured = {}
