@@ -684,13 +684,17 @@ def plot_losses(report: Mapping[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for arm in report["arms"]:
+    fig, ax = plt.subplots(figsize=(7.5, 3.5))
+    variants = list(dict.fromkeys(arm["variant"] for arm in report["arms"]))
+    seeds = list(dict.fromkeys(arm["seed"] for arm in report["arms"]))
+    styles = ("-", "--", ":", "-.")
+    for arm in report["arms"]:  # colour: arm, line style: seed
         hist = arm["train"]["loss_history"]
-        ax.plot([h["step"] for h in hist], [h["loss"] for h in hist], label=f"{arm['variant']} s{arm['seed']}")
+        ax.plot([h["step"] for h in hist], [h["loss"] for h in hist], color=f"C{variants.index(arm['variant']) % 10}",
+                ls=styles[seeds.index(arm["seed"]) % len(styles)], lw=1.2, label=f"{arm['variant']} s{arm['seed']}")
     ax.set_xlabel("step (each sample a fresh scene)")
     ax.set_ylabel("training loss (nats/token)")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
