@@ -36,6 +36,7 @@ from .oracle import DEFAULT_BOX_MARGIN, DEFAULT_FLOOR_BAND, oracle_labels
 from .ply import cleanup as do_cleanup
 from .ply import NonFinitePointsError, read_point_cloud, write_point_cloud
 from .preprocess import DEFAULT_NUM_BINS, grid_size_for, preprocess_point_cloud
+from .sources import SemanticSource
 from .voxel import VOXEL_RULES
 
 
@@ -161,12 +162,13 @@ def _read(pcd: str, label_property: Optional[str], labels: Optional[str], drop_n
     return pts, cloud.colors_or_black, cloud.labels, pts.shape[0] + n_bad, n_bad
 
 
-def _oracle_groups(pts: np.ndarray, layout_path: str, prec, box_margin: float, floor_band: float):
+def _oracle_groups(pts: np.ndarray, source: SemanticSource, prec, floor_band: float):
+    layout_path = source.path
     text = read_layout_text(layout_path, "--layout")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # collected as notes below
         lay = Layout.from_text(text, source=layout_path)
-        res = oracle_labels(pts, lay, precedence=prec, box_margin=box_margin, floor_band=floor_band,
+        res = oracle_labels(pts, lay, precedence=prec, box_margin=source.box_margin, floor_band=floor_band,
                             where=layout_path)
     nonfinite = [w for w in lay.warnings if "not a finite number" in w.reason]
     if nonfinite:  # the parser skips such a line; its points would silently lose their colour
@@ -226,7 +228,8 @@ def colorize(
     notes: List[str] = []
     lay: Optional[Layout] = None
     if layout is not None:
-        groups, notes, lay = _oracle_groups(pts, layout, prec, box_margin, floor_band)
+        groups, notes, lay = _oracle_groups(pts, SemanticSource("layout", layout, box_margin=box_margin), prec,
+                                            floor_band)
     else:
         lm = load_label_map(label_map) if isinstance(label_map, str) and label_map != "groups" else label_map
         groups = labels_to_groups(labs, lm, num_points=pts.shape[0], where=labels or f"{pcd}:{label_property}")
