@@ -269,3 +269,38 @@ def test_save_adapter_warns_once_when_host_weights_changed_since_wrap(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         rgbb.save_adapter(model, tmp_path / "c")  # once per wrapped model
+
+
+def test_the_smallest_positive_width_is_a_valid_field(tmp_path, host):
+    """Widths are positive integers: 1 passes the reader's field check (0 is refused, see test_bad_inputs_api)."""
+    from spatiallm_rgbb.adapter_io import read_adapter
+
+    rgbb.wrap(host)
+    folder = rgbb.save_adapter(host, tmp_path / "a")
+    meta = json.loads((folder / "rgbb_config.json").read_text())
+    meta["base_in_channels"] = 1
+    (folder / "rgbb_config.json").write_text(json.dumps(meta))
+    assert read_adapter(folder).meta["base_in_channels"] == 1
+    with pytest.raises(ValueError, match="saved for base in channels 1, but this host has 6"):
+        rgbb.wrap(build_reference_host("tiny", seed=0)[0], adapter=folder)
+
+
+def test_rgbb_keys_in_finds_top_level_and_nested_plugin_tensors(tmp_path):
+    from spatiallm_rgbb.adapter_io import rgbb_keys_in
+
+    weight_map = {"rgbb.code_stem.weight": "a", "base_model.model.rgbb.shift.router.0.bias": "a",
+                  "model.embed_tokens.weight": "a", "xrgbb.other": "a"}
+    (tmp_path / "model.safetensors.index.json").write_text(json.dumps({"weight_map": weight_map}))
+    assert rgbb_keys_in(tmp_path) == ["base_model.model.rgbb.shift.router.0.bias", "rgbb.code_stem.weight"]
+
+
+def test_load_plugin_state_is_strict_by_default(host):
+    from spatiallm_rgbb.plugin_state import load_plugin_state
+
+    rgbb.wrap(host)
+    plugin = rgbb.get_plugin(host)
+    state = {k: v.clone() for k, v in plugin.state_dict().items()}
+    del state["shift.router.0.bias"]
+    with pytest.raises(ValueError, match=r"missing \['shift.router.0.bias'\]"):
+        load_plugin_state(host, plugin, state, source="here")
+    assert load_plugin_state(host, plugin, state, source="here", strict=False) == ["shift.router.0.bias"]
