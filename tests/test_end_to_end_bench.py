@@ -54,7 +54,8 @@ def test_report_has_the_issue_keys(run):
     assert report["device"] == "cpu"
     assert report["widths"]["host"] == "tiny" and report["widths"]["llm"]["hidden_size"] == 64
     assert report["repeats"]["infer"] == 1 and report["repeats"]["train"] == 1
-    assert report["machine"]["torch_threads"] == 1 and report["machine"]["load_average_at_end"]
+    assert report["machine"]["torch_threads"] == 1 and report["machine"]["load_average_at_start"]
+    assert report["runs"][0]["load_average_at_end"] and report["runs"][0]["command"].startswith("python benchmarks/end_to_end.py")
     assert report["defaults"]["rgbb_config"]["prototype_grad"] == "auto"  # the defaults, recorded
 
 
@@ -158,3 +159,20 @@ def test_cuda_device_without_cuda_says_so(tmp_path):
         pytest.skip("CUDA is available here")
     with pytest.raises(RuntimeError, match="CUDA is not available"):
         bench.main(_argv(tmp_path / "x.json", "--device", "cuda", "--sections", "infer", "--tokens", "2"))
+
+
+def test_assemble_merges_the_partial_files_of_several_runs(run, tmp_path):
+    out, report = run
+    lines = bench.read_lines(out.with_suffix(".partial.jsonl"))
+    infer = tmp_path / "infer.partial.jsonl"
+    train = tmp_path / "train.partial.jsonl"
+    runs = [x for x in lines if "run" in x or "run_end" in x]
+    assert runs and runs[0]["run"]["machine"]["cpu_model"]
+    infer.write_text("".join(json.dumps(x) + "\n" for x in runs + [x for x in lines if x.get("id", "").startswith(("infer", "cli"))]))
+    train.write_text("".join(json.dumps(x) + "\n" for x in [x for x in lines if x.get("id", "").startswith("train")]))
+    merged = tmp_path / "merged.json"
+    assert bench.main(_argv(merged, "--assemble", "--partial", f"{infer},{train}")) == 0
+    again = json.loads(merged.read_text())
+    assert again["infer"] == report["infer"] and again["train"] == report["train"]
+    assert again["runs"][0]["command"] == report["runs"][0]["command"]
+    assert again["machine"]["load_average_1min_range"][0] <= again["machine"]["load_average_1min_range"][1]

@@ -19,7 +19,7 @@ from .constants import (
     SCHEMA, SCRIPT, SIZES,
 )
 from .report import assemble, evaluate_goals, summary_lines
-from .units import read_lines, run_units, unit_id
+from .units import append_line, read_lines, run_units, unit_id
 
 SECTIONS = ("infer", "cli", "train")
 
@@ -67,10 +67,13 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--deadline-min", type=float, default=None, help="start no repeat after this many minutes; what "
                    "was measured is kept (marked partial)")
     p.add_argument("--out", default=str(REPO / "docs" / "perf" / "end_to_end.json"))
-    p.add_argument("--partial", default=None, help="the incremental JSONL file (default: --out with .partial.jsonl)")
+    p.add_argument("--partial", default=None, help="the incremental JSONL file (default: --out with .partial.jsonl); "
+                   "with --assemble a comma list of them, merged")
     p.add_argument("--resume", action="store_true", help="keep the partial file's finished units, run the rest")
     p.add_argument("--assemble", action="store_true", help="only rebuild --out (and .txt) from the partial file")
     p.add_argument("--note", default="", help="free text stored in the JSON (e.g. how loaded the machine was)")
+    p.add_argument("--min-available-gib", type=float, default=1.5, help="stop a worker when the machine's available "
+                   "memory falls below this (a shared machine: before the OOM killer picks someone's process); 0: off")
     p.add_argument("--no-malloc-shim", action="store_true", help="CPU peak from the resident set only")
     p.add_argument("--in-process", action="store_true", help="run the workers in this process (tests)")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -118,7 +121,7 @@ def worker_kwargs(args: argparse.Namespace, encoder: str, units: List[Dict[str, 
     return dict(size=args.size, encoder=encoder, units=units, partial=str(partial), device=args.device,
                 threads=args.threads, vocab_size=args.vocab,
                 dtype="bfloat16" if args.device == "cuda" else "float32", deadline=deadline,
-                learning_rate=args.learning_rate)
+                learning_rate=args.learning_rate, min_available_gib=args.min_available_gib)
 
 
 def run_worker_subprocess(kwargs: Dict[str, Any], malloc_shim: Optional[Path]) -> None:
@@ -128,8 +131,9 @@ def run_worker_subprocess(kwargs: Dict[str, Any], malloc_shim: Optional[Path]) -
         env["LD_PRELOAD"] = " ".join([str(malloc_shim), *([env["LD_PRELOAD"]] if env.get("LD_PRELOAD") else [])])
         env[MALLOC_SHIM_ENV] = str(malloc_shim)
     proc = subprocess.run([sys.executable, str(SCRIPT), "--worker", json.dumps(kwargs)], env=env)
-    if proc.returncode != 0:
-        raise RuntimeError(f"end-to-end worker for {kwargs['encoder']} failed (exit {proc.returncode})")
+    if proc.returncode != 0:  # what it measured is in the partial file; the report says what is missing
+        print(f"end-to-end worker for {kwargs['encoder']} failed (exit {proc.returncode}); its finished units and "
+              "repeats are kept", flush=True)
 
 
 def _defaults() -> Dict[str, Any]:
@@ -154,22 +158,53 @@ def widths(args: argparse.Namespace) -> Dict[str, Any]:
             "llm_dtype": "bfloat16 (inference), bf16 autocast (training)" if args.device == "cuda" else "float32"}
 
 
-def write_report(args: argparse.Namespace, lines: List[Dict[str, Any]], machine: Dict[str, Any],
+def _runs(lines: List[Dict[str, Any]], partials: Sequence[Path]) -> List[Dict[str, Any]]:
+    """The invocations behind the partial lines: their header (command, machine, settings) and end lines; for a
+    partial file without headers, the report written beside it."""
+    runs: Dict[str, Dict[str, Any]] = {}
+    for line in lines:
+        if "run" in line:
+            runs[line["run"]["started"]] = dict(line["run"])
+        elif "run_end" in line and line["run_end"]["started"] in runs:
+            runs[line["run_end"]["started"]].update(line["run_end"])
+    if not runs:
+        for part in partials:
+            beside = Path(str(part).replace(".partial.jsonl", ".json"))
+            if beside.is_file():
+                old = json.loads(beside.read_text())
+                for run in old.get("runs") or [{"command": old.get("command"), "note": old.get("note"),
+                                                "machine": old.get("machine"), "repeats": old.get("repeats"),
+                                                "elapsed_s": old.get("elapsed_s"), "started": str(beside)}]:
+                    runs[run["started"]] = run
+    return list(runs.values())
+
+
+def write_report(args: argparse.Namespace, lines: List[Dict[str, Any]], runs: List[Dict[str, Any]],
                  command: str, elapsed: Optional[float]) -> Dict[str, Any]:
     import torch
 
-    body = assemble(lines)
+    body = assemble([x for x in lines if "unit" in x])
     device = args.device
     if device == "cuda" and torch.cuda.is_available():
         device = f"cuda: {torch.cuda.get_device_name(0)}"
+    machine = dict(runs[0]["machine"]) if runs and runs[0].get("machine") else machine_info(args.threads, args.device)
+    loads = [x for r in runs for x in ((r.get("machine") or {}).get("load_average_at_start"),
+                                       r.get("load_average_at_end") or (r.get("machine") or {}).get("load_average_at_end")) if x]
+    if loads:
+        machine["load_average_1min_range"] = [min(x[0] for x in loads), max(x[0] for x in loads)]
+    repeats: Dict[str, Any] = {}
+    for r in runs or [{"repeats": {"infer": args.repeats, "train": args.train_repeats, "cli": args.cli_repeats,
+                                   "cli_scenes": args.cli_scenes}}]:
+        for k, v in (r.get("repeats") or {}).items():
+            repeats.setdefault(k, set()).add(v)
+    repeats = {k: (min(v) if len(v) == 1 else sorted(v)) for k, v in repeats.items()}
     report = {
-        "schema": SCHEMA, "command": command, "note": args.note,
+        "schema": SCHEMA, "command": command, "note": args.note or "; ".join(dict.fromkeys(
+            r.get("note") for r in runs if r.get("note"))),
         "device": device, "time_basis": "cuda_events" if args.device == "cuda" else
         ("process_cpu_time (1 torch thread)" if args.threads == 1 else "process_cpu_time"),
-        "widths": widths(args),
-        "repeats": {"infer": args.repeats, "train": args.train_repeats, "cli": args.cli_repeats,
-                    "cli_scenes": args.cli_scenes},
-        "machine": machine, "defaults": _defaults(), **body, "elapsed_s": elapsed,
+        "widths": widths(args), "repeats": repeats,
+        "machine": machine, "runs": runs, "defaults": _defaults(), **body, "elapsed_s": elapsed,
     }
     report["goals"] = evaluate_goals(report, args.device)
     out = Path(args.out)
@@ -186,34 +221,48 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         run_units(**kwargs, log=lambda m: print(m, flush=True))
         return 0
     out = Path(args.out)
-    partial = Path(args.partial) if args.partial else out.with_suffix(".partial.jsonl")
+    partials = [Path(x) for x in args.partial.split(",")] if args.partial else [out.with_suffix(".partial.jsonl")]
     command = " ".join(["python", "benchmarks/end_to_end.py", *(sys.argv[1:] if argv is None else list(argv))])
     if args.assemble:
-        lines = read_lines(partial)
-        machine = lines[0].get("machine", {}) if lines and "machine" in lines[0] else machine_info(args.threads, args.device)
-        report = write_report(args, [x for x in lines if "unit" in x], machine, command, None)
+        lines = [x for part in partials for x in read_lines(part)]
+        report = write_report(args, lines, _runs(lines, partials), command, None)
         print("\n".join(summary_lines(report)))
         return 0
+    partial = partials[0]
     if partial.exists() and not args.resume:
         partial.unlink()
     done = {x["id"] for x in read_lines(partial) if "unit" in x and not x.get("progress") and not x.get("skipped")}
     plan = {enc: [u for u in units if unit_id(u) not in done] for enc, units in plan_units(args).items()}
     plan = {enc: units for enc, units in plan.items() if units}
+    if not plan:  # --resume with every unit finished: only the report is rebuilt
+        print("every unit of the plan is in the partial file already; rebuilding the report", flush=True)
+        lines = read_lines(partial)
+        report = write_report(args, lines, _runs(lines, [partial]), command, None)
+        print("\n".join(summary_lines(report)))
+        return 0
     t0 = time.perf_counter()
     machine = machine_info(args.threads, args.device)
     deadline = time.time() + 60 * args.deadline_min if args.deadline_min else None
     shim = build_malloc_shim() if args.device == "cpu" and not args.no_malloc_shim and not args.in_process else None
     machine["malloc_shim"] = str(shim) if shim else None
+    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    sections = _list(args.sections, SECTIONS, "sections")
+    append_line(partial, {"run": {"started": started, "command": command, "note": args.note, "machine": machine,
+                                  "widths": widths(args), "units": [unit_id(u) for us in plan.values() for u in us],
+                                  "repeats": {k: v for k, v in (("infer", args.repeats), ("train", args.train_repeats),
+                                                                ("cli", args.cli_repeats), ("cli_scenes", args.cli_scenes))
+                                              if k.split("_")[0] in sections}}})
     for enc, units in plan.items():
         print(f"[{enc}] units: {', '.join(unit_id(u) for u in units)}", flush=True)
         kwargs = worker_kwargs(args, enc, units, partial, deadline)
         if args.in_process:
-            run_units(**kwargs, log=lambda m: print(m, flush=True))
+            run_units(**{**kwargs, "min_available_gib": 0.0}, log=lambda m: print(m, flush=True))
         else:
             run_worker_subprocess(kwargs, shim)
-    machine["load_average_at_end"] = list(os.getloadavg())
-    report = write_report(args, [x for x in read_lines(partial) if "unit" in x], machine, command,
-                          time.perf_counter() - t0)
+    append_line(partial, {"run_end": {"started": started, "load_average_at_end": list(os.getloadavg()),
+                                      "elapsed_s": time.perf_counter() - t0}})
+    lines = read_lines(partial)
+    report = write_report(args, lines, _runs(lines, [partial]), command, time.perf_counter() - t0)
     print("\n".join(summary_lines(report)))
     print(f"\nwrote {out} and {out.with_suffix('.txt')} in {(time.perf_counter() - t0) / 60:.1f} min")
     return 0

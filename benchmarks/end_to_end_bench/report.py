@@ -91,7 +91,9 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
         "train_by_encoder": train_by_encoder,
         "unit_summaries": {uid: {"unit": line["unit"], "summary": line["result"]["summary"],
                                  "partial": bool(line["result"].get("partial") or line["result"].get("stopped")),
-                                 "seconds": line["result"].get("seconds")} for uid, line in sorted(units.items())},
+                                 "seconds": line["result"].get("seconds"),
+                                 "load_average_at_end": line["result"].get("load_average_at_end")}
+                           for uid, line in sorted(units.items())},
     }
 
 
@@ -178,8 +180,13 @@ def summary_lines(report: Dict[str, Any]) -> List[str]:
     m = report["machine"]
     lines = [report.get("command", ""), report.get("note", ""),
              f"device {report['device']}; machine {m.get('cpu_model')}, {m.get('logical_cores')} cores, torch "
-             f"{m.get('torch')}, {m.get('torch_threads')} thread(s); load average at start {m.get('load_average_at_start')}, "
-             f"at end {m.get('load_average_at_end')}; time basis {report['time_basis']}", ""]
+             f"{m.get('torch')}, {m.get('torch_threads')} thread(s); time basis {report['time_basis']}"]
+    for run in report.get("runs", []):
+        start = (run.get("machine") or {}).get("load_average_at_start")
+        end = run.get("load_average_at_end") or (run.get("machine") or {}).get("load_average_at_end")
+        lines.append(f"run {run.get('started')}: {run.get('command')} (load average {start} -> {end}"
+                     + (f", {run['elapsed_s'] / 60:.0f} min" if run.get("elapsed_s") else "") + ")")
+    lines.append("")
     lines += table_lines(report)
     lines += ["", f"goals ({sum(g['met'] for g in report['goals'])}/{len(report['goals'])} met):"]
     for g in report["goals"]:

@@ -37,6 +37,39 @@ class _Deadline(Exception):
     pass
 
 
+def mem_available_bytes() -> Optional[int]:
+    """``MemAvailable`` of /proc/meminfo (None where there is none)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def start_memory_guard(min_available: float, partial: Path, what: Callable[[], str], interval: float = 0.5) -> None:
+    """On a shared machine: end this worker (exit 3, a line in the partial file) when the machine's available
+    memory falls below ``min_available`` bytes, before the kernel's OOM killer picks someone's process."""
+    import threading
+
+    if not min_available or mem_available_bytes() is None:
+        return
+
+    def watch():
+        while True:
+            avail = mem_available_bytes()
+            if avail is not None and avail < min_available:
+                msg = (f"memory guard: {avail / 2**30:.1f} GiB available < {min_available / 2**30:.1f} GiB during "
+                       f"{what()}: worker stopped")
+                print(msg, flush=True)
+                append_line(partial, {"id": what(), "skipped": "memory_guard", "message": msg})
+                os._exit(3)
+            time.sleep(interval)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def append_line(path: Path, record: Dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a", encoding="utf-8") as f:
@@ -62,13 +95,15 @@ def read_lines(path: Path) -> List[Dict[str, Any]]:
 def run_units(size: str, encoder: str, units: List[Dict[str, Any]], partial: str, device: str = "cpu",
               threads: int = 1, vocab_size: Optional[int] = None, dtype: str = "float32",
               deadline: Optional[float] = None, scene_seed: int = DEFAULT_SCENE_SEED, learning_rate: float = 5e-5,
-              log: Callable[[str], None] = print) -> None:
+              min_available_gib: float = 0.0, log: Callable[[str], None] = print) -> None:
     """Run ``units`` (all of one encoder) on one host; results appended to ``partial`` (JSONL)."""
     torch.set_num_threads(int(threads))
     dev = torch.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("--device cuda: CUDA is not available on this machine")
     partial_path = Path(partial)
+    current = {"unit": "host build"}
+    start_memory_guard(min_available_gib * 2**30, partial_path, lambda: current["unit"])
     t0 = time.perf_counter()
     model, tokenizer = build_host(size, encoder, vocab_size=vocab_size)
     model.to(dev)
@@ -89,6 +124,7 @@ def run_units(size: str, encoder: str, units: List[Dict[str, Any]], partial: str
 
     for u in units:
         uid = unit_id(u)
+        current["unit"] = uid
         if deadline is not None and time.time() > deadline:
             log(f"[{uid}] not started: past the deadline")
             append_line(partial_path, {"id": uid, "unit": u, "skipped": "deadline"})
@@ -122,6 +158,7 @@ def run_units(size: str, encoder: str, units: List[Dict[str, Any]], partial: str
         if u["kind"] in ("infer", "train"):
             result["input"] = get_input(u["points"]).describe()
         result["seconds"] = time.perf_counter() - t1
+        result["load_average_at_end"] = list(os.getloadavg())  # the machine is shared: how loaded it was
         result["memory_method"] = memory.method
         append_line(partial_path, {"id": uid, "unit": u, "result": result})
         log(f"{label} done in {result['seconds'] / 60:.1f} min")
