@@ -176,3 +176,16 @@ def test_assemble_merges_the_partial_files_of_several_runs(run, tmp_path):
     assert again["infer"] == report["infer"] and again["train"] == report["train"]
     assert again["runs"][0]["command"] == report["runs"][0]["command"]
     assert again["machine"]["load_average_1min_range"][0] <= again["machine"]["load_average_1min_range"][1]
+
+
+def test_extrapolated_ratio_keeps_the_prefill_and_scales_the_decode():
+    def run(prefill, per_token, encoder, t=600):
+        total = prefill + per_token * (t - 1)
+        return {"tokens": {str(t): {"time_s": total, "wall_s": 2 * total}}, "prefill_s": prefill, "encoder_s": encoder}
+
+    repeats = [{"unwrapped": run(30.0, 0.1, 18.0), "auto": run(40.0, 0.1, 27.0)}]
+    row = bench.extrapolate(repeats, 600, 1500, f=0.5)
+    assert row["ratio"] == pytest.approx((40 + 0.1 * 1499) / (30 + 0.1 * 1499), abs=1e-4)
+    assert row["floor"] == pytest.approx(1 + 0.5 * 18 / (30 + 0.1 * 1499), abs=1e-4)
+    assert row["wall_s"] == pytest.approx(2 * (30 + 0.1 * 1499), abs=0.1)
+    assert "not measured" in row["method"]

@@ -21,6 +21,33 @@ def latest_results(lines: List[Dict[str, Any]]) -> Dict[str, Dict[str, Any]]:
     return {**{k: v for k, v in progress.items() if k not in done}, **done}
 
 
+def extrapolate(repeats: List[Dict[str, Dict[str, Any]]], measured: int, target: int, f: float) -> Dict[str, Any]:
+    """The ratio at ``target`` new tokens from runs of ``measured`` tokens: per run, prefill (time to the first token)
+    + the run's own decode time per token x (target - 1); paired per repeat like the measured ratios.
+
+    Exact where the wrapped and the unwrapped decode step cost the same (the plugin runs once per scene, in the
+    prefill: one encoder call per generate) and the per-token cost does not grow over the extra tokens (it grows
+    with the KV cache, so the extrapolated decode is slightly short and the ratio slightly high).
+    """
+    from overhead_bench import spread
+
+    def total(s, key="time_s"):
+        row = s["tokens"][str(measured)]
+        t = row[key]
+        pre = s["prefill_s"] * t / row["time_s"]  # the prefill on the time basis, scaled for the wall-clock one
+        return pre + (t - pre) * (target - 1) / max(measured - 1, 1)
+
+    ratios = [total(r["auto"]) / total(r["unwrapped"]) for r in repeats]
+    shares = [r["unwrapped"]["encoder_s"] / total(r["unwrapped"]) for r in repeats]
+    rs, fl = spread(ratios), spread([1 + f * e for e in shares])
+    return {"ratio": _r(rs["median"]), "iqr": [_r(rs["q1"]), _r(rs["q3"])], "floor": _r(fl["median"]),
+            "encoder_share": _r(spread(shares)["median"]), "n": rs["n"],
+            "wall_s": _r(spread([total(r["unwrapped"], "wall_s") for r in repeats])["median"], 1),
+            "ratio_to_floor": None if rs["median"] is None else _r(rs["median"] / fl["median"]),
+            "extrapolated_from_tokens": measured,
+            "method": "prefill + measured decode time per token x (tokens - 1), per run; not measured"}
+
+
 def _r(x: Optional[float], n: int = 4) -> Optional[float]:
     return None if x is None else round(float(x), n)
 
@@ -78,6 +105,15 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
                                     "encoder_backward_s": _r(x["encoder_backward_s"], 2)}
                                 for v, x in s["variants"].items() if v != "auto"}}
             train_by_encoder.setdefault(u["encoder"], {})[u["recipe"]] = row
+    extrapolated: Dict[str, Dict[str, Any]] = {}
+    for uid, line in units.items():  # 1500 new tokens where only shorter answers were measured
+        u, res = line["unit"], line["result"]
+        if u["kind"] != "infer" or not res.get("repeats") or "1500" in by_encoder.get(u["encoder"], {}).get("tokens", {}):
+            continue
+        if int(u["tokens"]) < 1500 and int(u["tokens"]) >= max(int(k) for k in by_encoder[u["encoder"]]["tokens"]):
+            f = res.get("input", {}).get("foreground_fraction")
+            if f is not None:
+                extrapolated.setdefault(u["encoder"], {})["1500"] = extrapolate(res["repeats"], int(u["tokens"]), 1500, f)
     primary_enc = primary if primary in by_encoder else next(iter(by_encoder), None)
     train = train_by_encoder.get(primary, next(iter(train_by_encoder.values()), {}))
     train = {r: train[r] for r in RECIPES if r in train}
@@ -86,6 +122,7 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
         "infer_peak_ratio": by_encoder.get(primary_enc, {}).get("peak_ratio") if primary_enc else None,
         "infer_encoder": primary_enc,
         "infer_by_encoder": by_encoder,
+        "infer_extrapolated": extrapolated,
         "infer_command": cli,
         "train": train,
         "train_by_encoder": train_by_encoder,
@@ -156,6 +193,11 @@ def table_lines(report: Dict[str, Any]) -> List[str]:
                          f"{_f(row['ratio'])}{_iqr(row['iqr'])} (n={row['n']}{', partial' if row['partial'] else ''}) | "
                          f"{_f(row['floor'])} (e={_f(row['encoder_share'], '{:.2f}')}) | {_f(row['wall_s'], '{:.0f}')} s wall | "
                          f"{_f(e.get('peak_ratio'))} |")
+    for enc, by_t in report.get("infer_extrapolated", {}).items():
+        for t, row in by_t.items():
+            lines.append(f"| ... {t} new tokens, {enc}: *extrapolated* from the {row['extrapolated_from_tokens']}-token runs "
+                         f"(their prefill + their decode time per token) | {_f(row['ratio'])}{_iqr(row['iqr'])} | "
+                         f"{_f(row['floor'])} (e={_f(row['encoder_share'], '{:.2f}')}) | ~{_f(row['wall_s'], '{:.0f}')} s wall | |")
     for enc, c in report["infer_command"].items():
         lines.append(f"| `spatiallm-rgbb infer`, {enc}, per scene ({c['tokens']} new tokens; model load apart: "
                      f"{_f(c['model_load_wall_s'], '{:.0f}')} s unwrapped, {_f(c['wrapped_model_load_wall_s'], '{:.0f}')} s "

@@ -92,6 +92,13 @@ def read_lines(path: Path) -> List[Dict[str, Any]]:
     return out
 
 
+def set_dtype(model, dtype: str) -> None:
+    """Inference: the LLM in ``dtype`` and the point encoder in float32 (as SpatialLM and ``infer
+    --inference_dtype`` do); training: float32 weights (``--device cuda`` trains under bf16 autocast)."""
+    model.to(getattr(torch, dtype))
+    model.point_backbone.to(torch.float32)
+
+
 def run_units(size: str, encoder: str, units: List[Dict[str, Any]], partial: str, device: str = "cpu",
               threads: int = 1, vocab_size: Optional[int] = None, dtype: str = "float32",
               deadline: Optional[float] = None, scene_seed: int = DEFAULT_SCENE_SEED, learning_rate: float = 5e-5,
@@ -107,9 +114,6 @@ def run_units(size: str, encoder: str, units: List[Dict[str, Any]], partial: str
     t0 = time.perf_counter()
     model, tokenizer = build_host(size, encoder, vocab_size=vocab_size)
     model.to(dev)
-    if dtype != "float32":  # the LLM in bf16, the point encoder in float32 (as SpatialLM and infer --inference_dtype)
-        model.to(getattr(torch, dtype))
-        model.point_backbone.to(torch.float32)
     n_params = sum(p.numel() for p in model.parameters())
     log(f"[{size}/{encoder}] host built in {time.perf_counter() - t0:.0f} s ({n_params / 1e6:.1f} M parameters, "
         f"vocab {model.config.vocab_size}, {dtype})")
@@ -139,6 +143,7 @@ def run_units(size: str, encoder: str, units: List[Dict[str, Any]], partial: str
             if deadline is not None and time.time() > deadline:
                 raise _Deadline()
 
+        set_dtype(model, dtype if u["kind"] == "infer" else "float32")
         try:
             if u["kind"] == "infer":
                 inp = get_input(u["points"])
