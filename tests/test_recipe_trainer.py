@@ -47,3 +47,21 @@ def test_trainer_subclass_saves_adapters_marks_checkpoints_and_logs(tmp_path, to
     assert plugin_ids <= covered  # every plugin parameter is optimised
     plugin_groups = [g for g, ids in zip(trainer.optimizer.param_groups, groups) if ids and ids <= plugin_ids]
     assert plugin_groups and {g["initial_lr"] for g in plugin_groups} == {host.rgbb.config.plugin_lr}
+
+
+def test_wrap_leaves_the_runs_random_stream_alone(tokenizer):
+    """The plugin's initialisation draws from a side stream: the global stream after wrapping is the plain run's,
+    and the same seed builds the same plugin (every rank alike)."""
+    from spatiallm_rgbb.recipe.session import _wrap_off_the_stream
+
+    hosts = [build_reference_host(tokenizer=tokenizer, seed=0)[0] for _ in range(2)]
+    torch.manual_seed(42)
+    _wrap_off_the_stream(hosts[0], None)
+    after_wrap = torch.rand(4)
+    torch.manual_seed(42)
+    plain = torch.rand(4)
+    torch.manual_seed(42)
+    _wrap_off_the_stream(hosts[1], None)
+    assert torch.equal(after_wrap, plain)
+    for a, b in zip(hosts[0].rgbb.state_dict().values(), hosts[1].rgbb.state_dict().values()):
+        assert torch.equal(a, b)

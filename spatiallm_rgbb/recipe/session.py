@@ -5,7 +5,8 @@ for the duration of a run (:class:`RecipeSession`; undone exactly by :meth:`Reci
 
 * ``trainer.load_model`` -> SpatialLM's ``load_model`` (from_pretrained, ``num_bins``, its freezing flags through
   ``init_adapter``), then :func:`spatiallm_rgbb.wrap` with the ``rgbb:`` block's config: the plugin's parameters are
-  created after SpatialLM's freezing and are all trainable (``train_code_stem`` decides the stem's code columns);
+  created after SpatialLM's freezing and are all trainable (``train_code_stem`` decides the stem's code columns),
+  initialised from a side RNG stream so the run's own random stream (data order, augmentation) is the plain run's;
 * ``trainer.CustomSeq2SeqTrainer`` -> a subclass (:func:`rgbb_trainer_class`) whose optimizer puts the plugin's
   parameters in their own group (:func:`spatiallm_rgbb.train.optim.create_rgbb_optimizer`), which adds
   :class:`~spatiallm_rgbb.train.callback.RGBBLoggingCallback` and
@@ -30,13 +31,27 @@ from .outputs import CompleteCheckpointCallback, save_final_adapter
 from .scene_codes import CodeCache
 
 
+def _wrap_off_the_stream(model: Any, config: Any) -> None:
+    """``wrap`` with its random initialisation drawn from a side stream (seed: torch's initial seed + 17, i.e.
+    SpatialLM's ``seed`` + 17 after its ``set_seed``): the global RNG stream is left where the plain run has it, so
+    the data order and every later draw match SpatialLM's run without the plugin, and every rank builds the same
+    plugin."""
+    import torch
+
+    from ..wrap import wrap
+
+    devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed((torch.initial_seed() + 17) % (2 ** 63))
+        wrap(model, config)
+
+
 def wrapped_load_model(original, options: RecipeOptions):
     """SpatialLM's ``load_model`` followed by :func:`spatiallm_rgbb.wrap` (same signature as SpatialLM's)."""
-    from ..wrap import wrap
 
     def load_model(tokenizer, data_args, model_args, finetuning_args, is_trainable: bool = False):
         model = original(tokenizer, data_args, model_args, finetuning_args, is_trainable)
-        wrap(model, options.config)
+        _wrap_off_the_stream(model, options.config)
         if not is_trainable:
             model.requires_grad_(False)
             model.eval()
