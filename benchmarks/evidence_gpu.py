@@ -31,12 +31,12 @@ from typing import Any, Dict, List, Optional
 ROOT = Path(__file__).resolve().parents[1]
 
 # tier 2 at GPU size: a 4x wider / deeper LLM than the CPU runs' 96 x 3 and a twice-as-wide 4-stage encoder;
-# 1000 steps x batch 8 = 8000 fresh scenes per arm and seed (24 000 per arm over the 3 seeds)
+# 600 steps x batch 8 = 4800 fresh scenes per arm and seed (14 400 per arm over the 3 seeds)
 GPU_LLM = dict(hidden_size=256, intermediate_size=768, num_hidden_layers=4, num_attention_heads=4,
                num_key_value_heads=2)
 GPU_POINT = dict(stride=(2, 2, 2), enc_depths=(1, 1, 1, 1), enc_channels=(32, 64, 128, 128), enc_num_head=(2, 4, 8, 8),
                  enc_patch_size=(64, 64, 64, 64))
-GPU_TIER2 = dict(steps=1000, batch_size=8, learning_rate=1e-3, warmup_steps=50, warm_steps=600, test_scenes=32,
+GPU_TIER2 = dict(steps=600, batch_size=8, learning_rate=1e-3, warmup_steps=30, warm_steps=400, test_scenes=24,
                  floor_scenes=24, seeds=(0, 1, 2), workers=4, save_every=0, llm_overrides=GPU_LLM,
                  point_overrides=GPU_POINT)
 TINY_TIER2 = dict(steps=2, batch_size=1, warmup_steps=1, warm_steps=2, test_scenes=3, floor_scenes=2, seeds=(0,),
@@ -44,8 +44,8 @@ TINY_TIER2 = dict(steps=2, batch_size=1, warmup_steps=1, warm_steps=2, test_scen
 
 
 # tier 1 (the readout module's BenchConfig readout_* fields): the same reading scenes and encoder as tier 2
-GPU_TIER1 = dict(n_scenes=960, split=(0.75, 0.05, 0.2), readout_steps=1500, readout_seeds=(0, 1, 2),
-                 readout_test_scenes=48, jobs=4, threads=2, point_overrides=GPU_POINT)
+GPU_TIER1 = dict(n_scenes=480, split=(0.75, 0.05, 0.2), readout_steps=1000, readout_seeds=(0, 1, 2),
+                 readout_test_scenes=48, jobs=6, threads=2, point_overrides=GPU_POINT)
 TINY_TIER1 = dict(n_scenes=10, split=(0.7, 0.0, 0.3), readout_steps=2, readout_seeds=(0,),
                   readout_variants=("raw", "rgbb_noshift"), readout_test_scenes=3, jobs=1, threads=1,
                   point_overrides={})
@@ -68,6 +68,8 @@ def tier1_config(args):
     knobs = dict(TINY_TIER1 if args.tiny else GPU_TIER1)
     if args.seeds:
         knobs["readout_seeds"] = tuple(args.seeds)
+    if args.tier1_steps:
+        knobs["readout_steps"] = args.tier1_steps
     return BenchConfig(out_dir=str(Path(args.work) / "tier1"), scene_preset="reading",
                        scene_overrides={"invisible_openings": True}, num_bins=320, readout=True, **knobs)
 
@@ -100,6 +102,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="model seeds (default 0 1 2; tiny: 0)")
     p.add_argument("--steps", type=int, default=None, help="tier-2 training steps per arm")
     p.add_argument("--tier2_only", action="store_true", help="skip tier 1")
+    p.add_argument("--tier1_steps", type=int, default=None, help="tier-1 read-out steps per run")
     args = p.parse_args(argv)
 
     import torch

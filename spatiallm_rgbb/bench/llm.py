@@ -156,11 +156,15 @@ class LLMConfig:
     def warm_fingerprint(self) -> str:
         return self._hash(self.WARM_FIELDS)
 
-    def arm_fingerprint(self) -> str:
-        """What changes an arm's result (not the seeds / variant lists, output folders, workers, threads)."""
+    def arm_fingerprint(self, variant: str = "raw") -> str:
+        """What changes an arm's result (not the seeds / variant lists, output folders, workers, threads); for a
+        wrapped variant also the package's plugin defaults (a new code start or plugin lr retrains it)."""
         skip = {"out_dir", "report_dir", "seeds", "variants", "gated_variants", "prefetch", "processes", "workers",
                 "threads", "save_every", "gate_wall_gap", "gate_extent_corr"}
-        return self._hash([k for k in self.to_dict() if k not in skip])
+        d = {k: v for k, v in self.to_dict().items() if k not in skip}
+        if get_variants([variant])[0].fusion == "point":
+            d["rgbb_defaults"] = RGBBConfig().to_dict()
+        return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
     def bench_config(self) -> BenchConfig:
         """The :class:`BenchConfig` the bench's helpers (hosts, floors, decoding, evaluation) read."""
@@ -251,6 +255,21 @@ def stream(cfg: LLMConfig, tokenizer, seed: int, code: str = "semantic", base: i
 
 
 # ============================================================================================== warm start
+def token_of_row(capture: TokenCapture, n_rows: int) -> torch.Tensor:
+    """:meth:`TokenCapture.token_of_row` with the index on the encoder's device (CUDA-safe)."""
+    for point in capture.points:
+        chain = [point]
+        while "pooling_parent" in chain[-1].keys():
+            chain.append(chain[-1]["pooling_parent"])
+        if chain[-1]["feat"].shape[0] != n_rows or point["feat"].shape[0] != capture.tokens.shape[0]:
+            continue
+        index = torch.arange(n_rows, device=point["feat"].device)
+        for p in reversed(chain[:-1]):
+            index = p["pooling_inverse"].to(index.device)[index]
+        return index
+    raise RuntimeError(f"no encoder call over all {n_rows} input rows with {capture.tokens.shape[0]} tokens")
+
+
 def warm_dir(cfg: LLMConfig) -> Path:
     return Path(cfg.out_dir) / "warm"
 
@@ -296,7 +315,7 @@ def warm_encoder(cfg: LLMConfig, tokenizer, device="cpu", log: Log = print) -> D
         with autocast(device, cfg.bf16):
             model(input_ids=ids, point_clouds=rows[None])
         tokens = capture.tokens.float()
-        tok = capture.token_of_row(rows.shape[0]).to(device)
+        tok = token_of_row(capture, rows.shape[0])
         y = torch.zeros(tokens.shape[0], 4, device=device)
         y[tok, groups.long()] = 1.0  # the token holds a row of group g
         pos = y.mean(0).clamp_min(1e-3)
@@ -329,7 +348,7 @@ def load_arm(cfg: LLMConfig, variant: str, seed: int) -> Optional[Dict[str, Any]
     if not path.is_file():
         return None
     data = json.loads(path.read_text())
-    return data if data.get("fingerprint") == cfg.arm_fingerprint() else None
+    return data if data.get("fingerprint") == cfg.arm_fingerprint(variant) else None
 
 
 def build_arm_model(cfg: LLMConfig, variant_name: str, tokenizer, seed: int, device="cpu"):
@@ -454,10 +473,10 @@ def run_arm(cfg: LLMConfig, variant_name: str, seed: int, held: Held, device="cp
         return done
     work = arm_dir(cfg, variant_name, seed)
     stamp = work / "fingerprint.txt"
-    if stamp.is_file() and stamp.read_text().strip() != cfg.arm_fingerprint():
+    if stamp.is_file() and stamp.read_text().strip() != cfg.arm_fingerprint(variant_name):
         shutil.rmtree(work)  # an unfinished arm of another configuration
     work.mkdir(parents=True, exist_ok=True)
-    stamp.write_text(cfg.arm_fingerprint() + "\n")
+    stamp.write_text(cfg.arm_fingerprint(variant_name) + "\n")
     torch.manual_seed(seed)
     model, variant = build_arm_model(cfg, variant_name, held.tokenizer, seed, device)
     code = "none" if not variant.uses_code else ("random" if variant.code == "random" else "semantic")
@@ -468,7 +487,9 @@ def run_arm(cfg: LLMConfig, variant_name: str, seed: int, held: Held, device="cp
     t0 = time.perf_counter()
     scored = score_arm(cfg, model, variant, held, work, device)
     scored["metrics"].update({"final_loss": train["final_loss"], "train_time_s": train["train_time_s"]})
-    result = {"variant": variant_name, "label": variant.label, "seed": seed, "fingerprint": cfg.arm_fingerprint(),
+    result = {"variant": variant_name, "label": variant.label, "seed": seed,
+              "fingerprint": cfg.arm_fingerprint(variant_name), "rgbb_config": (variant.rgbb_config(RGBBConfig.from_dict(
+                  {**RGBBConfig().to_dict(), **cfg.base_rgbb})).to_dict() if variant.fusion == "point" else None),
               "train": train, "score_time_s": time.perf_counter() - t0, "scenes_seen": cfg.steps * cfg.batch_size,
               **scored}
     write_json(work / RESULT_FILE, result)
