@@ -69,7 +69,7 @@ READING_POINT = dict(stride=(2, 2, 2), enc_depths=(1, 1, 1, 1), enc_channels=(16
 ARM_METRICS = ("wall_gap", "door_gap", "opening_gap", "nll_all", "nll_wall", "nll_door", "nll_opening",
                "extent_corr", "extent_mae_m", "wall_f1@0.25", "corr_wall_f1@0.25", "door_f1@0.25",
                "corr_door_f1@0.25", "window_f1@0.25", "corr_window_f1@0.25", "corr_layout_f1@0.25",
-               "corr_opening_miss@0.25", "final_loss", "code_stem_norm", "train_time_s")
+               "corr_opening_miss@0.25", "final_loss", "code_stem_norm", "code_stem_share", "train_time_s")
 _STREAM_BASE = 1_000
 _WARM_STREAM_BASE = 500_000
 
@@ -412,6 +412,8 @@ def train_arm(cfg: LLMConfig, model, variant, train_ds, tokenizer, seed: int, wo
 
     args = _training_args(cfg, seed, work, device)
     opt, opt_name = _optimizer(model, args)
+    lr_groups = None if opt is None else [{"name": g.get("name"), "lr": float(g["lr"]),
+                                           "params": int(sum(p.numel() for p in g["params"]))} for g in opt.param_groups]
     callbacks = [ProgressFile(work / "progress.txt")] + ([RGBBLoggingCallback()] if is_wrapped(model) else [])
     trainer = Trainer(model=model, args=args, train_dataset=train_ds, callbacks=callbacks,
                       data_collator=BenchCollator(tokenizer.pad_token_id, keep_code=variant.uses_code),
@@ -434,7 +436,7 @@ def train_arm(cfg: LLMConfig, model, variant, train_ds, tokenizer, seed: int, wo
     shutil.rmtree(work / "trainer", ignore_errors=True)
     model.eval()
     return {"train_time_s": elapsed, "steps": int(trainer.state.global_step), "loss_history": history,
-            "final_loss": float(np.mean(tail)) if tail else None, "optimizer": opt_name,
+            "final_loss": float(np.mean(tail)) if tail else None, "optimizer": opt_name, "lr_groups": lr_groups,
             "resumed_from": resume}
 
 
@@ -486,7 +488,9 @@ def run_arm(cfg: LLMConfig, variant_name: str, seed: int, held: Held, device="cp
     train = train_arm(cfg, model, variant, train_ds, held.tokenizer, seed, work, device)
     t0 = time.perf_counter()
     scored = score_arm(cfg, model, variant, held, work, device)
-    scored["metrics"].update({"final_loss": train["final_loss"], "train_time_s": train["train_time_s"]})
+    last = train["loss_history"][-1] if train["loss_history"] else {}
+    scored["metrics"].update({"final_loss": train["final_loss"], "train_time_s": train["train_time_s"],
+                              "code_stem_share": last.get("code_stem_share")})
     result = {"variant": variant_name, "label": variant.label, "seed": seed,
               "fingerprint": cfg.arm_fingerprint(variant_name), "rgbb_config": (variant.rgbb_config(RGBBConfig.from_dict(
                   {**RGBBConfig().to_dict(), **cfg.base_rgbb})).to_dict() if variant.fusion == "point" else None),
@@ -647,7 +651,8 @@ def run_llm(cfg: LLMConfig, device="cpu", log: Log = print, command: Optional[st
 _TABLE = (("wall_gap", "wall gap"), ("door_gap", "door gap"), ("extent_corr", "extent r"),
           ("corr_wall_f1@0.25", "corr wall F1@.25"), ("corr_door_f1@0.25", "corr door F1@.25"),
           ("corr_window_f1@0.25", "corr win F1@.25"), ("corr_opening_miss@0.25", "corr opening Miss@.25"),
-          ("nll_all", "held-out NLL"), ("final_loss", "train loss"), ("code_stem_norm", "W_code norm"))
+          ("nll_all", "held-out NLL"), ("final_loss", "train loss"), ("code_stem_norm", "W_code norm"),
+          ("code_stem_share", "code share"))
 
 
 def _cell(entry: Optional[Mapping[str, Any]]) -> str:
@@ -692,7 +697,13 @@ def render_markdown(report: Mapping[str, Any]) -> str:
                      + " | ".join(_cell(row.get(k)) for k, _ in _TABLE) + " |")
     for name, row in report.get("floors", {}).items():
         lines.append(f"| {name} | - | - | - | {_f(row.get('corr_wall_f1@0.25'))} | {_f(row.get('corr_door_f1@0.25'))} | "
-                     f"{_f(row.get('corr_window_f1@0.25'))} | {_f(row.get('corr_opening_miss@0.25'))} | - | - | - |")
+                     f"{_f(row.get('corr_window_f1@0.25'))} | {_f(row.get('corr_opening_miss@0.25'))} | - | - | - | - |")
+    opt = sorted({(a["variant"], a["train"].get("optimizer"), json.dumps(a["train"].get("lr_groups")))
+                  for a in report.get("arms", [])})
+    if opt:
+        lines += ["", "Optimizers: " + "; ".join(
+            f"{v}: {o}" + ("" if g == "null" else " (" + ", ".join(f"{x['name']} lr {x['lr']:g}" for x in json.loads(g)
+                                                                   if x.get("params")) + ")") for v, o, g in opt) + "."]
     lines += ["", "Mean ± sample std over seeds. Gaps: held-out loss (nats/token) of the wall / door lines with another "
               "scene's points minus with the scene's own (how much the host reads its points). Corrected F1: the "
               "project's evaluation with the corrected plane distance (`corr_` columns).", ""]
