@@ -614,7 +614,7 @@ def _run_arm_sets(cfg: LLMConfig, names: Sequence[str], held: Held, device, log:
 
 
 def run_llm(cfg: LLMConfig, device="cpu", log: Log = print, command: Optional[str] = None,
-            budget_s: Optional[float] = None, parallel_seeds: bool = False) -> Dict[str, Any]:
+            budget_s: Optional[float] = None, parallel_seeds: bool = False, note: Optional[str] = None) -> Dict[str, Any]:
     """Tier 2 end to end (module docstring). ``budget_s``: no arm is started that the slowest arm so far says would
     end past it (the report lists the arms left out). ``parallel_seeds``: one spawned process per seed, all on
     ``device`` at once (a small host leaves a GPU mostly idle). Returns the ``llm.json`` content."""
@@ -636,7 +636,7 @@ def run_llm(cfg: LLMConfig, device="cpu", log: Log = print, command: Optional[st
         table = aggregate(results)
     report = {"gate": gate, "llm": table, "floors": floor_table(held.floors), "warm_start": warm,
               "config": cfg.to_dict(), "machine": machine_info(device), "wall_time_s": time.perf_counter() - t_start,
-              "command": command, "skipped_for_budget": skipped,
+              "command": command, "note": note, "skipped_for_budget": skipped,
               "not_run_gate_failed": [] if gate["passed"] else gated,
               "arms": [{k: r[k] for k in ("variant", "seed", "train", "generation", "scenes_seen")} for r in results]}
     rdir = Path(cfg.report_dir or cfg.out_dir)
@@ -671,6 +671,8 @@ def render_markdown(report: Mapping[str, Any]) -> str:
                  f"torch {report['machine']['torch']}); wall time {report['wall_time_s'] / 60:.1f} min.")
     if report.get("command"):
         lines += ["", "Command:", "", "```", report["command"], "```"]
+    if report.get("note"):
+        lines += ["", report["note"]]
     lines += ["", f"Setup: every training sample a fresh `{cfg['scene_preset']}` scene (overrides "
               f"{cfg['scene_overrides']}), " + ("with SpatialLM's training augmentation (90° z-rotations, scale U(0.75, 1.25), "
               "train-mode grid sampling)" if cfg["augment"] else "not augmented") + " and its code on its points; target `{cfg['target']}`; "
@@ -752,6 +754,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="NAME=JSON", help="an LLMConfig field")
     p.add_argument("--prepare_only", action="store_true", help="held-out data, floors and the warm start only")
     p.add_argument("--budget_min", type=float, default=None, help="start no arm that would end past this")
+    p.add_argument("--note", default=None, help="a paragraph for the report (how the arms were run, the machine)")
     args = p.parse_args(argv)
     fields = {"out_dir": args.out, "report_dir": args.report}
     for item in args.set:
@@ -770,7 +773,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         warm_encoder(cfg, held.tokenizer, args.device, log)
         return 0
     run_llm(cfg, args.device, log, command=command,
-            budget_s=None if args.budget_min is None else 60 * args.budget_min)
+            budget_s=None if args.budget_min is None else 60 * args.budget_min, note=args.note)
     return 0
 
 
