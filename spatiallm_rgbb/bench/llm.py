@@ -87,7 +87,8 @@ class LLMConfig:
     ``point_backbone``'s state to use instead).
     Training: steps, batch_size, learning_rate, warmup_steps, weight_decay, max_grad_norm, seeds, save_every
     (Trainer checkpoint interval, for resuming; 0: none), bf16 (autocast on CUDA).
-    Arms: variants (always), gated_variants (only when the raw arm passes the gate), gate thresholds.
+    Arms: variants (always), gated_variants (only when the raw arm passes the gate), gate thresholds. Without
+    ``raw`` in ``variants`` the gate has no numbers and fails (a run of some arms only, to be summarized later).
     """
 
     out_dir: str = "rgbb_evidence_llm"
@@ -134,8 +135,6 @@ class LLMConfig:
         self.seeds = tuple(int(s) for s in self.seeds)
         self.variants, self.gated_variants = tuple(self.variants), tuple(self.gated_variants)
         get_variants(list(self.variants) + list(self.gated_variants))  # unknown names raise
-        if "raw" not in self.variants:
-            raise ValueError("LLMConfig.variants must include 'raw' (the gate reads the raw arm)")
         for name in ("steps", "batch_size", "test_scenes", "floor_scenes"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"LLMConfig.{name} must be a positive integer, got {getattr(self, name)!r}")
