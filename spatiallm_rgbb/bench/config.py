@@ -223,8 +223,13 @@ class BenchConfig:
     )
 
     def probe_fingerprint(self) -> str:
-        """A hash of what changes the probe (data, host size, the probe's budget)."""
+        """A hash of what changes the probe (data, host size, the probe's budget, the plugin's defaults: its code
+        start and learning rate)."""
+        from ..config import RGBBConfig
+
         d = {k: v for k, v in self.to_dict().items() if k in self.PROBE_FIELDS}
+        defaults = RGBBConfig()
+        d["plugin_defaults"] = [defaults.code_init, defaults.plugin_lr, defaults.plugin_lr_ratio]
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
     CALIBRATION_FIELDS = PRETRAIN_FIELDS[:-3] + ("max_test_scenes", "max_new_tokens", "pretrain_learning_rate",

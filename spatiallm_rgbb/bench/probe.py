@@ -237,7 +237,7 @@ class ProbeTraining:
         """The bench's probe: encoder and head at ``cfg.probe_learning_rate``, the plugin at its config's rate (the
         defaults a user gets: ``RGBBConfig.plugin_lr``), the default code start."""
         lr = float(cfg.probe_learning_rate)
-        return cls(host_lr=lr, head_lr=lr)
+        return cls(host_lr=lr, head_lr=lr, log_every=max(1, int(cfg.probe_steps) // 5))
 
 
 def _probe_model(variant: str, tokenizer, cfg: BenchConfig, seed: int, code_init: Optional[str] = None):
@@ -439,43 +439,105 @@ def _cached_run(out: Path, cfg: BenchConfig, name: str, compute: Callable[[], Di
     return data
 
 
-def run_probe(cfg: BenchConfig, log: Log = print) -> Dict[str, Any]:
-    """The probe (module docstring): ``frozen`` over :data:`FROZEN_VARIANTS` and, with ``cfg.probe_steps`` > 0,
-    ``joint`` over :data:`PROBE_VARIANTS`, x ``cfg.probe_seeds``; finished runs are reused from ``probe/runs/``.
-    Writes ``probe/probe.json`` and returns its content."""
-    out = Path(cfg.out_dir) / "probe"
+def _probe_data(cfg: BenchConfig):
+    """(tokenizer, train scenes, test scenes) of the probe."""
     root = data_dir_of(cfg)
     tokenizer = load_tokenizer(Path(cfg.out_dir))
-    t0 = time.perf_counter()
     train = probe_scenes(split_records(root, "train", cfg.probe_train_scenes), cfg, "train")
     test = probe_scenes(split_records(root, "test", cfg.probe_test_scenes), cfg, "test")
+    return tokenizer, train, test
+
+
+def _compute_run(mode: str, variant: str, seed: int, train: Sequence, test: Sequence, tokenizer,
+                 cfg: BenchConfig) -> Dict[str, Any]:
+    """Train (or fit, frozen) and score one (mode, variant, seed): the cached run's content."""
+    if mode == "frozen":
+        res = frozen_probe(variant, seed, train, test, tokenizer, cfg)
+    else:
+        res = train_probe(variant, seed, train, test, tokenizer, cfg)
+    labs = [lab for _, lab in res["per_scene"]]
+    return {"scores": score_probe(res["per_scene"], test), "train_s": res["train_s"],
+            "final_loss": res["final_loss"], "tokens_per_scene": float(np.mean([len(b["door"]) for b in labs])),
+            "token_positive_rate": {t: float(np.mean(np.concatenate([b[t] for b in labs]))) for t in PROBE_TARGETS},
+            "code_usage": res.get("code_usage", [])}
+
+
+_WORKER_DATA: Dict[str, Any] = {}
+
+
+def _pool_run(job: Tuple[BenchConfig, str, str, int]) -> None:
+    """A worker process's share of :func:`run_probe` (loads the scenes once per process, writes the cache)."""
+    cfg, mode, variant, seed = job
+    if "data" not in _WORKER_DATA:
+        _WORKER_DATA["data"] = _probe_data(cfg)
+    tokenizer, train, test = _WORKER_DATA["data"]
+    key = variant if mode == "joint" else f"frozen_{variant}"
+    _cached_run(Path(cfg.out_dir) / "probe", cfg, f"{key}_seed{seed}",
+                lambda: _compute_run(mode, variant, seed, train, test, tokenizer, cfg))
+
+
+def run_probe(cfg: BenchConfig, log: Log = print) -> Dict[str, Any]:
+    """The probe (module docstring): ``frozen`` over :data:`FROZEN_VARIANTS` and, with ``cfg.probe_steps`` > 0,
+    ``joint`` over :data:`PROBE_VARIANTS`, x ``cfg.probe_seeds``; finished runs are reused from ``probe/runs/``;
+    with ``cfg.jobs`` > 1 the joint runs train in that many spawned processes. Writes ``probe/probe.json`` and
+    returns its content."""
+    out = Path(cfg.out_dir) / "probe"
+    t0 = time.perf_counter()
+    tokenizer, train, test = _probe_data(cfg)
     plan = [("frozen", v, s) for s in cfg.probe_seeds for v in FROZEN_VARIANTS]
     if cfg.probe_steps > 0:
         plan += [("joint", v, s) for s in cfg.probe_seeds for v in PROBE_VARIANTS]
+    if int(cfg.jobs) > 1:
+        import multiprocessing as mp
+
+        joint = [(cfg, m, v, s) for m, v, s in plan if m == "joint"]
+        with mp.get_context("spawn").Pool(min(int(cfg.jobs), max(1, len(joint)))) as pool:
+            pool.map(_pool_run, joint, chunksize=1)
     runs: Dict[Tuple[str, int], Dict[str, Any]] = {}
     for mode, variant, seed in plan:
-        fn = frozen_probe if mode == "frozen" else train_probe
-
-        def compute(fn=fn, variant=variant, seed=seed):
-            res = fn(variant, seed, train, test, tokenizer, cfg)
-            labs = [lab for _, lab in res["per_scene"]]
-            return {"scores": score_probe(res["per_scene"], test), "train_s": res["train_s"],
-                    "final_loss": res["final_loss"], "tokens_per_scene": float(np.mean([len(b["door"]) for b in labs])),
-                    "token_positive_rate": {t: float(np.mean(np.concatenate([b[t] for b in labs]))) for t in PROBE_TARGETS}}
-
         key = variant if mode == "joint" else f"frozen_{variant}"
-        runs[(key, seed)] = r = _cached_run(out, cfg, f"{key}_seed{seed}", compute)
+        runs[(key, seed)] = r = _cached_run(out, cfg, f"{key}_seed{seed}", lambda mode=mode, variant=variant, seed=seed:
+                                            _compute_run(mode, variant, seed, train, test, tokenizer, cfg))
         door = r["scores"]["door"]
         log(f"[probe {key} seed {seed}] door AUC {_round(door['auc'])} AP {_round(door['ap'])}")
     first = next(iter(runs.values()))
     result = {"probe_fingerprint": cfg.probe_fingerprint(), "targets": summarize_probe(runs), "config": {k: getattr(cfg, k) for k in (
         "probe_steps", "probe_seeds", "probe_learning_rate", "probe_train_scenes", "probe_test_scenes")},
+              "plugin_defaults": _plugin_defaults(),
+              "code_usage": summarize_code_usage(runs),
               "frozen_head_steps": FROZEN_HEAD_STEPS, "num_train_scenes": len(train), "num_test_scenes": len(test),
               "tokens_per_scene_mean": first.get("tokens_per_scene"), "positive_rate": first.get("token_positive_rate"),
               "wall_time_s": time.perf_counter() - t0,
               "runs": {f"{v}/seed{s}": r for (v, s), r in runs.items()}}
     write_json(out / "probe.json", result)
     return result
+
+
+def _plugin_defaults() -> Dict[str, Any]:
+    """The RGBBConfig defaults the probe's wrapped variants train with (code start, plugin lr)."""
+    d = RGBBConfig()
+    return {"code_init": d.code_init, "plugin_lr": d.plugin_lr, "plugin_lr_ratio": d.plugin_lr_ratio}
+
+
+def summarize_code_usage(runs: Mapping[Tuple[str, int], Mapping[str, Any]]) -> Dict[str, Any]:
+    """``{variant: {code_stem_norm_start, code_stem_norm, code_stem_share_start, code_stem_share, seeds}}``: the
+    recorded code usage at the first and the last reading, mean over seeds (joint runs of wrapped variants)."""
+    out: Dict[str, Any] = {}
+    for (variant, seed), r in sorted(runs.items()):
+        usage = r.get("code_usage") or []
+        if not usage:
+            continue
+        row = out.setdefault(variant, {"seeds": [], "first": [], "last": []})
+        row["seeds"].append(seed)
+        row["first"].append(usage[0])
+        row["last"].append(usage[-1])
+    for variant, row in out.items():
+        first, last = row.pop("first"), row.pop("last")
+        for key in ("code_stem_norm", "code_stem_share"):
+            row[f"{key}_start"] = float(np.mean([u[key] for u in first]))
+            row[key] = float(np.mean([u[key] for u in last]))
+        row["steps"] = int(last[0]["step"])
+    return out
 
 
 def load_probe(cfg: BenchConfig) -> Optional[Dict[str, Any]]:
