@@ -77,3 +77,52 @@ def test_one_of_two_gt_elements_matched_gives_f1_two_thirds(tmp_path, kind):
     e = res["per_class"]["sofa" if kind == "box" else kind]
     assert e["f1@0.25"] == pytest.approx(2 / 3) and e["f1@0.5"] == 0.0
     assert (e["miss@0.25"], e["miss@0.5"]) == (0.5, 1.0)
+
+
+# ---- the plane test's distance threshold and the degenerate check, the box z intervals -------------------------
+def _wall(y: float, height: float = 2.5):
+    from spatiallm_rgbb.layout import Wall
+
+    return Wall(0, 0.0, y, 0.0, 4.0, y, 0.0, height, 0.2).corners()
+
+
+def test_a_parallel_wall_exactly_at_the_distance_tolerance_is_not_compared():
+    from spatiallm_rgbb.eval.iou import DISTANCE_TOLERANCE, plane_iou_2d
+
+    # wall a -> b along +x, normal (b - a) x (top - a) = (0, -4h, 0): a wall at y = -d lies at signed distance +d
+    assert (0.2 * (4 * 2.5)) / (4 * 2.5) == DISTANCE_TOLERANCE == 0.2  # exactly at the threshold in floats
+    assert plane_iou_2d(_wall(0.0), _wall(-0.2)) == 0.0  # "< 0.2" as SpatialLM: not compared
+    assert plane_iou_2d(_wall(0.0), _wall(-0.19)) == 1.0
+    assert plane_iou_2d(_wall(0.0), _wall(-0.2), corrected_distance=True) == 0.0
+
+
+def test_a_degenerate_ground_truth_rectangle_is_reported_not_a_crash():
+    from spatiallm_rgbb.eval.iou import DegeneratePlaneError, plane_iou_2d, plane_iou_matrix
+
+    flat = _wall(0.0, height=0.0)  # zero area: normal length 0
+    with pytest.raises(DegeneratePlaneError):
+        plane_iou_2d(_wall(0.0), flat)
+    tiny = _wall(0.0, height=2.5e-8)  # normal length 4 * 2.5e-8 = 1e-7
+    with pytest.raises(DegeneratePlaneError):  # |n1| = 0.1, |n2| = 1e-7: the product 1e-8 is below 1e-6
+        plane_iou_2d(_wall(0.0, height=0.025), tiny)
+    iou, bad = plane_iou_matrix([_wall(0.0)], [_wall(0.0), flat])
+    assert iou.tolist() == [[1.0, 0.0]] and bad == [(0, 1)]
+
+
+@pytest.mark.parametrize("corrected, expected", [(False, 0.5), (True, 0.5)])
+def test_box_z_overlap_with_the_lower_box_first_and_second(corrected, expected):
+    """Unit footprints; a spans z [0, 1] (centre 0.5), b spans [0, 2] (centre 1): true overlap 1, IoU 1 / (1 + 2 - 1).
+    Official (bbox 0.9.4, intervals [cz - h, cz]): [-0.5, 0.5] and [-1, 1]: overlap 1 as well."""
+    from spatiallm_rgbb.eval.iou import box_iou_3d
+    from spatiallm_rgbb.layout import Bbox
+
+    a = Bbox(0, "x", 0.0, 0.0, 0.5, 0.0, 1.0, 1.0, 1.0)
+    b = Bbox(0, "x", 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 2.0)
+    assert box_iou_3d(a, b, corrected_z=corrected) == expected
+    assert box_iou_3d(b, a, corrected_z=corrected) == expected
+    # b raised by 1.5: true z [1.5, 3.5] overlaps a's [0, 1] not at all; the official intervals [-0.5, 0.5] and
+    # [0.5, 2.5] touch: 0 either way; raised by 0.5: true [0.5, 2.5] -> overlap 0.5, IoU 0.5 / 2.5; official
+    # [-0.5, 0.5] and [-0.5, 1.5] -> overlap 1, IoU 1 / 2
+    up = Bbox(0, "x", 0.0, 0.0, 1.5, 0.0, 1.0, 1.0, 2.0)
+    assert box_iou_3d(a, up, corrected_z=corrected) == (0.2 if corrected else 0.5)
+    assert box_iou_3d(up, a, corrected_z=corrected) == (0.2 if corrected else 0.5)
