@@ -8,6 +8,7 @@ official protocol and in the corrected one (``corrected_distance`` and ``correct
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from spatiallm_rgbb.eval import evaluate
@@ -126,3 +127,17 @@ def test_box_z_overlap_with_the_lower_box_first_and_second(corrected, expected):
     up = Bbox(0, "x", 0.0, 0.0, 1.5, 0.0, 1.0, 1.0, 2.0)
     assert box_iou_3d(a, up, corrected_z=corrected) == (0.2 if corrected else 0.5)
     assert box_iou_3d(up, a, corrected_z=corrected) == (0.2 if corrected else 0.5)
+
+
+def test_match_reports_which_elements_are_in_counted_pairs_at_each_threshold():
+    from spatiallm_rgbb.eval.matching import match
+
+    iou = np.array([[0.0, 0.6, 0.0], [0.3, 0.0, 0.0]], dtype=np.float32)  # 2 predictions, 3 GT
+    m = match(iou, 0.25)
+    assert m.tuple.tp == 2 and sorted(m.pairs) == [(0, 1), (1, 0)]
+    assert m.pred_matched.tolist() == [True, True] and m.gt_matched.tolist() == [True, True, False]
+    m = match(iou, 0.5)
+    assert m.tuple.tp == 1 and m.pairs == [(0, 1)]
+    assert m.pred_matched.tolist() == [True, False] and m.gt_matched.tolist() == [False, True, False]
+    empty = match(np.zeros((0, 2), dtype=np.float32), 0.25)
+    assert empty.gt_matched.tolist() == [False, False] and empty.tuple.num_gt == 2
