@@ -141,3 +141,21 @@ def test_match_reports_which_elements_are_in_counted_pairs_at_each_threshold():
     assert m.pred_matched.tolist() == [True, False] and m.gt_matched.tolist() == [False, True, False]
     empty = match(np.zeros((0, 2), dtype=np.float32), 0.25)
     assert empty.gt_matched.tolist() == [False, False] and empty.tuple.num_gt == 2
+
+
+def test_match_prefers_pairs_strictly_above_the_threshold_like_spatiallm():
+    """SpatialLM's cost is -1 only where IoU > t (strictly), then it counts assigned pairs with IoU >= t. Here the
+    solver takes the one strict pair (0, 1) and leaves (1, 0) at IoU 0, so the two pairs exactly at t (0, 0) and
+    (1, 1) are never both counted: tp = 1, not 2."""
+    from spatiallm_rgbb.eval.matching import match
+
+    iou = np.array([[0.5, 0.6], [0.0, 0.5]], dtype=np.float32)
+    assert match(iou, 0.5).tuple.tp == 1
+    assert match(iou, 0.45).tuple.tp == 2  # all three pairs strictly above: the two-pair assignment wins
+
+
+def test_match_compares_an_integer_matrix_as_floats():
+    from spatiallm_rgbb.eval.matching import match
+
+    assert match(np.array([[0]]), 0.5).tuple.tp == 0  # 0 < 0.5 (an integer threshold would round 0.5 to 0)
+    assert match(np.array([[1]]), 0.5).tuple.tp == 1
