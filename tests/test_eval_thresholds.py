@@ -159,3 +159,13 @@ def test_match_compares_an_integer_matrix_as_floats():
 
     assert match(np.array([[0]]), 0.5).tuple.tp == 0  # 0 < 0.5 (an integer threshold would round 0.5 to 0)
     assert match(np.array([[1]]), 0.5).tuple.tp == 1
+
+
+@pytest.mark.parametrize("end", ["0.0,1e-06", "1e-06,0.0", "0.0,2e-06"])
+def test_a_wall_whose_xy_extent_is_at_most_1e_6_m_is_left_out(tmp_path, end):
+    """SpatialLM drops walls with an xy extent <= 1e-6 m (strictly above counts); its doors go with it."""
+    gt = ["wall_0=Wall(0.0,0.0,0.0,4.0,0.0,0.0,2.5,0.2)", f"wall_1=Wall(0.0,0.0,0.0,{end},0.0,2.5,0.2)"]
+    res = evaluate(*write_set(tmp_path, {"a": gt}, {"a": gt[:1]}), verbose=False)
+    left_out = res["excluded_layout"]["gt"].get("zero_length_walls", 0)
+    assert left_out == (0 if end == "0.0,2e-06" else 1)
+    assert res["per_class"]["wall"]["num_gt"] == 2 - left_out
