@@ -107,6 +107,7 @@ def test_label_mapping_unknown_and_not_evaluated_classes(tmp_path):
     pred = [SOFA, CHAIR, "bbox_4=Bbox(spaceship,1,1,1,0,1,1,1)"]
     res = run(write_set(tmp_path, {"a": gt}, {"a": pred}), label_mapping=str(mapping))
     assert len(res["box_classes"]) == 20 and "chair" in res["box_classes"]
+    assert res["settings"]["label_mapping"] is True
     assert res["per_class"]["chair"]["f1@0.25"] == 1.0 and res["per_class"]["sofa"]["f1@0.25"] == 1.0
     unknown = res["unknown_classes"]
     assert unknown["unmapped"] == {"gt": {"pillow": 1}, "pred": {"spaceship": 1}}

@@ -169,3 +169,13 @@ def test_a_wall_whose_xy_extent_is_at_most_1e_6_m_is_left_out(tmp_path, end):
     left_out = res["excluded_layout"]["gt"].get("zero_length_walls", 0)
     assert left_out == (0 if end == "0.0,2e-06" else 1)
     assert res["per_class"]["wall"]["num_gt"] == 2 - left_out
+
+
+def test_boxes_raised_to_the_minimum_scale_are_counted_per_side(tmp_path):
+    """A box counts as raised when its smallest scale is below 0.1 m; exactly 0.1 m is not raised."""
+    gt = ["bbox_0=Bbox(lamp,1.0,1.0,1.0,0.0,0.1,0.5,0.05)", "bbox_1=Bbox(lamp,3.0,1.0,1.0,0.0,0.1,0.5,0.5)",
+          "bbox_2=Bbox(lamp,5.0,1.0,1.0,0.0,0.05,0.05,0.05)"]
+    pred = gt[1:2]
+    res = evaluate(*write_set(tmp_path, {"a": gt}, {"a": pred}), verbose=False)
+    assert res["raised_to_minimum_scale"] == {"pred": 0, "gt": 2}
+    assert res["settings"]["label_mapping"] is False and res["settings"]["minimum_scale"] == 0.1
