@@ -179,3 +179,12 @@ def test_boxes_raised_to_the_minimum_scale_are_counted_per_side(tmp_path):
     res = evaluate(*write_set(tmp_path, {"a": gt}, {"a": pred}), verbose=False)
     assert res["raised_to_minimum_scale"] == {"pred": 0, "gt": 2}
     assert res["settings"]["label_mapping"] is False and res["settings"]["minimum_scale"] == 0.1
+
+
+def test_counts_add_up_over_scenes(tmp_path):
+    """num_gt, num_pred and tp are sums over the scenes; F1 is the mean of the per-scene F1."""
+    scenes = {"a": ROOM, "b": ROOM[:1]}
+    preds = {"a": ROOM[:1], "b": ROOM[:1] + ["wall_7=Wall(0.0,3.0,0.0,4.0,3.0,0.0,2.5,0.2)"]}
+    e = evaluate(*write_set(tmp_path, scenes, preds), verbose=False)["per_class"]["wall"]
+    assert (e["num_gt"], e["num_pred"], e["tp@0.25"]) == (3, 3, 2)
+    assert e["f1@0.25"] == pytest.approx((2 / 3 + 2 / 3) / 2) and e["miss@0.25"] == pytest.approx(1 / 3)

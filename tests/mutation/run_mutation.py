@@ -61,7 +61,7 @@ MODULES: Dict[str, Tuple[str, List[str]]] = {
     "eval.iou": ("spatiallm_rgbb/eval/iou.py", EVAL_TESTS),
     "eval.matching": ("spatiallm_rgbb/eval/matching.py", EVAL_TESTS),
     "eval.metrics": ("spatiallm_rgbb/eval/metrics.py", EVAL_TESTS),
-    "data.oracle": ("spatiallm_rgbb/data/oracle.py", ["tests/test_data_oracle.py"]),
+    "data.oracle": ("spatiallm_rgbb/data/oracle.py", ["tests/test_oracle_known_answers.py", "tests/test_data_oracle.py"]),
 }
 PACKAGE_OF_DIR = {"spatiallm_rgbb": "spatiallm_rgbb", "hooks": "spatiallm_rgbb.hooks", "adapters": "spatiallm_rgbb.adapters"}
 
