@@ -44,3 +44,9 @@ def test_a_metric_layout_with_some_integer_values_is_not_taken_for_a_discretized
     text = "wall_0=Wall(0,0,0,40,0,0,2.5,0.2)"
     pts = np.array([[20.0, 0.1, 1.0], [20.0, 1.0, 1.0]])
     assert oracle_from_text(pts, text).groups.tolist() == [WALL, OTHER]
+
+
+def test_the_floor_level_is_the_lowest_base_of_a_sloped_wall():
+    layout = Layout.from_text("wall_0=Wall(0.0,0.0,0.0,4.0,0.0,1.0,2.0,0.2)")  # base 0 at a, 1 at b
+    pts = np.array([[0.0, 0.1, 0.01], [3.96, 0.1, 1.0]])  # on the face plane: near z 0 (floor), near z 1 (not)
+    assert oracle_labels(pts, layout).groups.tolist() == [OTHER, WALL]
