@@ -160,23 +160,39 @@ def widths(args: argparse.Namespace) -> Dict[str, Any]:
 
 def _runs(lines: List[Dict[str, Any]], partials: Sequence[Path]) -> List[Dict[str, Any]]:
     """The invocations behind the partial lines: their header (command, machine, settings) and end lines; for a
-    partial file without headers, the report written beside it."""
+    partial file without headers (written before they existed), the report written beside it."""
     runs: Dict[str, Dict[str, Any]] = {}
     for line in lines:
         if "run" in line:
             runs[line["run"]["started"]] = dict(line["run"])
         elif "run_end" in line and line["run_end"]["started"] in runs:
             runs[line["run_end"]["started"]].update(line["run_end"])
-    if not runs:
-        for part in partials:
-            beside = Path(str(part).replace(".partial.jsonl", ".json"))
-            if beside.is_file():
-                old = json.loads(beside.read_text())
-                for run in old.get("runs") or [{"command": old.get("command"), "note": old.get("note"),
-                                                "machine": old.get("machine"), "repeats": old.get("repeats"),
-                                                "elapsed_s": old.get("elapsed_s"), "started": str(beside)}]:
-                    runs[run["started"]] = run
-    return list(runs.values())
+    for part in partials:
+        own = read_lines(part)
+        if any("run" in x for x in own):
+            continue
+        beside = Path(str(part).replace(".partial.jsonl", ".json"))
+        if not beside.is_file():
+            continue
+        old = json.loads(beside.read_text())
+        kinds = {x["unit"]["kind"] for x in own if "unit" in x}
+        repeats = {k: v for k, v in (old.get("repeats") or {}).items() if k.split("_")[0] in kinds}
+        runs[str(beside)] = {"command": old.get("command"), "note": old.get("note"), "machine": old.get("machine"),
+                             "repeats": repeats, "elapsed_s": old.get("elapsed_s"), "started": str(beside),
+                             "units": sorted({x["id"] for x in own if "unit" in x})}
+    return sorted(runs.values(), key=lambda r: ((r.get("machine") or {}).get("load_average_at_start") is None,
+                                                str(r.get("started"))))
+
+
+def _points(body: Dict[str, Any]) -> Dict[str, Any]:
+    """The scene points of what was measured: per inference token count, per recipe, the infer command."""
+    out: Dict[str, Any] = {}
+    for uid, x in body["unit_summaries"].items():
+        u = x["unit"]
+        key = {"infer": "infer", "cli": "infer_command", "train": "train"}[u["kind"]]
+        name = u.get("recipe") or f"{u['encoder']}/{u['tokens']}"
+        out.setdefault(key, {})[name] = u["points"]
+    return out
 
 
 def write_report(args: argparse.Namespace, lines: List[Dict[str, Any]], runs: List[Dict[str, Any]],
@@ -203,7 +219,7 @@ def write_report(args: argparse.Namespace, lines: List[Dict[str, Any]], runs: Li
             r.get("note") for r in runs if r.get("note"))),
         "device": device, "time_basis": "cuda_events" if args.device == "cuda" else
         ("process_cpu_time (1 torch thread)" if args.threads == 1 else "process_cpu_time"),
-        "widths": widths(args), "repeats": repeats,
+        "widths": {**widths(args), "points": _points(body)}, "repeats": repeats,
         "machine": machine, "runs": runs, "defaults": _defaults(), **body, "elapsed_s": elapsed,
     }
     report["goals"] = evaluate_goals(report, args.device)
