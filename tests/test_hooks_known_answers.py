@@ -208,6 +208,9 @@ def test_a_call_interrupted_inside_the_encoder_leaves_no_frame_behind_the_next_c
     handle.remove()
     assert len(state.frames) == 1  # left behind by the interrupted call
     with torch.no_grad():
+        host.point_backbone(_inp(s["rows"]))  # black: no filtered pass, the top-level call alone drops it
+    assert state.frames == []
+    with torch.no_grad():
         host.point_backbone(_inp(rows))
     assert state.frames == []
 
@@ -294,3 +297,26 @@ def test_a_nan_outside_the_code_columns_is_the_hosts_matter_not_a_code_error(hos
     bad_code[7, -1] = float("nan")
     with pytest.raises(ValueError, match="1 rows have NaN in the code columns"):
         host(**prompt, point_clouds=bad_code[None])
+
+
+def test_code_usage_reads_the_top_level_call_over_its_coloured_points():
+    """``code_stem_share`` = RMS(code @ W_code^T) / RMS(stem(raw)) over the coloured points of the whole cloud (not
+    of a class-filtered pass), ``code_stem_norm`` = ||W_code||_F; both recomputed here in numpy."""
+    host = _bare_host()
+    rgbb.wrap(host)
+    _hand_set_plugin(host, seed=9)
+    plugin = rgbb.get_plugin(host)
+    s = make_scene(300, seed=55)
+    rows = append_groups(s["rows"], s["groups"])
+    with torch.no_grad():
+        host.point_backbone(_inp(rows))
+    stem = host.point_backbone.embedding.stem.linear
+    w_code = plugin.code_stem.weight.detach().double().numpy()
+    raw, codes = rows[:, 3:9].double().numpy(), rows[:, 9:].double().numpy()
+    base = raw @ stem.weight.detach().double().numpy().T + stem.bias.detach().double().numpy()
+    term = codes @ w_code.T
+    coloured = (codes != 0).any(axis=1)
+    expected = np.sqrt((term[coloured] ** 2).sum() / (base[coloured] ** 2).sum())
+    usage = plugin.state.code_usage
+    assert float(usage["code_stem_share"]) == pytest.approx(expected, rel=1e-5)
+    assert float(usage["code_stem_norm"]) == pytest.approx(np.linalg.norm(w_code), rel=1e-6)
