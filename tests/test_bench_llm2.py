@@ -140,8 +140,9 @@ def test_tier2_two_steps_through_the_gpu_command_on_cpu(tmp_path, monkeypatch):
     assert llm["llm"]["rgbb_noshift"]["code_stem_norm"]["mean"] is not None
     assert llm["arms"][0]["scenes_seen"] == 2
     assert (out / "llm.md").read_text().startswith("# Tier 2")
-    # a rerun reuses the finished arms (and the warm start)
-    assert script.main(["--tiny", "--device", "cpu", "--tier2_only", "--out", str(out), "--work",
-                        str(tmp_path / "work")]) == 0
-    again = json.loads((out / "llm.json").read_text())
-    assert again["llm"]["raw"]["final_loss"] == llm["llm"]["raw"]["final_loss"]
+    # a rerun would reuse the finished arms: they are found under this config's fingerprint
+    from spatiallm_rgbb.bench.llm import LLMConfig, load_arm
+
+    cfg = LLMConfig.from_dict(llm["config"])
+    assert load_arm(cfg, "raw", 0)["metrics"]["final_loss"] == llm["llm"]["raw"]["final_loss"]["mean"]
+    assert load_arm(LLMConfig.from_dict({**llm["config"], "steps": 3}), "raw", 0) is None

@@ -726,7 +726,8 @@ def plot_losses(report: Mapping[str, Any], path: Path) -> None:
         ax.plot([h["step"] for h in hist], [h["loss"] for h in hist], color=f"C{variants.index(arm['variant']) % 10}",
                 ls=styles[seeds.index(arm["seed"]) % len(styles)], lw=1.2, label=f"{arm['variant']} s{arm['seed']}")
     ax.set_xlabel("step (each sample a fresh scene)")
-    ax.set_ylabel("training loss (nats/token)")
+    ax.set_ylabel("training loss (nats/token, log)")
+    ax.set_yscale("log")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.grid(alpha=0.3)
     fig.tight_layout()
