@@ -20,7 +20,7 @@ scene twice cannot memorise a fixed scene set.
 from __future__ import annotations
 
 import multiprocessing as mp
-from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Dict, Iterator, Optional
 
 import numpy as np
 import torch

@@ -666,15 +666,17 @@ def _cell(entry: Optional[Mapping[str, Any]]) -> str:
 def render_markdown(report: Mapping[str, Any]) -> str:
     cfg, gate = report["config"], report["gate"]
     lines = ["# Tier 2: an LLM host on fresh scenes (issue 19)", ""]
+    arm_s = sum((a["train"].get("train_time_s") or 0.0) for a in report.get("arms", []))
     lines.append(f"Machine: {report['machine'].get('gpu') or report['machine']['cpu']} ({report['machine']['device']}, "
-                 f"torch {report['machine']['torch']}); wall time {report['wall_time_s'] / 60:.1f} min.")
+                 f"torch {report['machine']['torch']}); wall time of the command {report['wall_time_s'] / 60:.1f} min; "
+                 f"the arms' training {arm_s / 60:.1f} min in all.")
     if report.get("command"):
         lines += ["", "Command:", "", "```", report["command"], "```"]
     if report.get("note"):
         lines += ["", report["note"]]
     lines += ["", f"Setup: every training sample a fresh `{cfg['scene_preset']}` scene (overrides "
               f"{cfg['scene_overrides']}), " + ("with SpatialLM's training augmentation (90° z-rotations, scale U(0.75, 1.25), "
-              "train-mode grid sampling)" if cfg["augment"] else "not augmented") + " and its code on its points; target `{cfg['target']}`; "
+              "train-mode grid sampling)" if cfg["augment"] else "not augmented") + f" and its code on its points; target `{cfg['target']}`; "
               f"{cfg['steps']} steps x batch {cfg['batch_size']} per arm at lr {cfg['learning_rate']}; host LLM "
               f"{cfg['llm_overrides']}, encoder {cfg['point_overrides'] or 'tiny preset'}, num_bins {cfg['num_bins']}; "
               f"encoder warm start: {report['warm_start'].get('source')} ({report['warm_start'].get('steps')} steps); "
@@ -765,8 +767,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             fields[name] = value
     cfg = LLMConfig(**fields)
     log = lambda s: print(s, flush=True)  # noqa: E731
-    command = "python -m spatiallm_rgbb.bench.llm " + " ".join(shlex.quote(a) for a in (argv if argv is not None
-                                                                                       else sys.argv[1:]))
+    given = list(argv if argv is not None else sys.argv[1:])
+    if args.note is not None and args.note in given:  # the note is printed below the command, not in it
+        given[given.index(args.note)] = "'<the note below>'"
+    command = "python -m spatiallm_rgbb.bench.llm " + " ".join(a if a == "'<the note below>'" else shlex.quote(a)
+                                                               for a in given)
     if args.prepare_only:
         torch.set_num_threads(int(cfg.threads))
         held = prepare_held_out(cfg, log)
