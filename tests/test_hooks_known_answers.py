@@ -301,9 +301,10 @@ def test_a_nan_outside_the_code_columns_is_the_hosts_matter_not_a_code_error(hos
 
 def test_code_usage_reads_the_top_level_call_over_its_coloured_points():
     """``code_stem_share`` = RMS(code @ W_code^T) / RMS(stem(raw)) over the coloured points of the whole cloud (not
-    of a class-filtered pass), ``code_stem_norm`` = ||W_code||_F; both recomputed here in numpy."""
+    of a class-filtered pass: with separate passes the last one holds a single group), ``code_stem_norm`` =
+    ||W_code||_F; both recomputed here in numpy."""
     host = _bare_host()
-    rgbb.wrap(host)
+    rgbb.wrap(host, rgbb.RGBBConfig(prototype_passes="separate"))
     _hand_set_plugin(host, seed=9)
     plugin = rgbb.get_plugin(host)
     s = make_scene(300, seed=55)
