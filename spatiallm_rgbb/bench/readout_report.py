@@ -126,13 +126,16 @@ def readout_plot(result: Mapping[str, Any], path: Path) -> Optional[Path]:
     classes = ("wall", "door", "window")
     colors = {"raw": "#7f7f7f", "rgbb_noshift": "#1f77b4", "full": "#d62728", "random_code": "#ff7f0e"}
     floor_style = {"floor_constant": ("black", "--"), "floor_random": ("#2ca02c", ":")}
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), gridspec_kw={"width_ratios": [3, 3, 2]})
     width = 0.8 / max(1, len(variants))
-    for ax, prefix, title in ((axes[0], "corr_", "corrected protocol"), (axes[1], "", "official protocol")):
+    panels = ((axes[0], "corr_{}_f1@0.25", classes, "corrected protocol", "{} F1@.25"),
+              (axes[1], "{}_f1@0.25", classes, "official protocol", "{} F1@.25"),
+              (axes[2], "token_auc_{}", ("door", "window"), "head's token classifier (held-out)", "{}-token AUC"))
+    for ax, key, classes, title, tick in panels:
         for i, v in enumerate(variants):
             means, stds = [], []
             for j, c in enumerate(classes):
-                s = result["readout"][v].get(f"{prefix}{c}_f1@0.25", {})
+                s = result["readout"][v].get(key.format(c), {})
                 means.append(s.get("mean") or 0.0)
                 stds.append(s.get("std") or 0.0)
                 x = j + (i - (len(variants) - 1) / 2) * width
@@ -144,19 +147,24 @@ def readout_plot(result: Mapping[str, Any], path: Path) -> Optional[Path]:
         for name, metrics in (result.get("floors") or {}).items():
             color, ls = floor_style.get(name, ("gray", "-."))
             for j, c in enumerate(classes):
-                s = metrics.get(f"{prefix}{c}_f1@0.25", {})
+                s = metrics.get(key.format(c), {})
                 if s.get("mean") is not None:
                     ax.hlines(s["mean"], j - 0.45, j + 0.45, colors=color, linestyles=ls,
                               label=VARIANT_LABELS.get(name, name) if j == 0 else None)
         ax.set_xticks(range(len(classes)))
-        ax.set_xticklabels([f"{c} F1@.25" for c in classes])
-        ax.set_title(title)
+        ax.set_xticklabels([tick.format(c) for c in classes])
+        ax.set_title(title, fontsize=10)
         ax.set_ylim(0, 1.05)
         ax.grid(axis="y", alpha=0.3)
-    axes[0].set_ylabel("F1 (mean ± seed std; dots: seeds)")
+    axes[2].axhline(0.5, color="gray", lw=0.8, ls="-.", label="chance (AUC 0.5)")
+    axes[0].set_ylabel("mean ± seed std; dots: seeds")
     handles, labels = axes[0].get_legend_handles_labels()
+    h2, l2 = axes[2].get_legend_handles_labels()
+    handles += [h for h, lab in zip(h2, l2) if lab.startswith("chance")]
+    labels += [lab for lab in l2 if lab.startswith("chance")]
     fig.legend(handles, labels, loc="center left", bbox_to_anchor=(0.83, 0.5), fontsize=8, frameon=False)
-    fig.suptitle("Tier 1 read-out: layout F1 of a set head on the point tokens (reading scenes, invisible openings)",
+    fig.suptitle("Tier 1 read-out: layout F1 and token AUC of a set head on the point tokens (reading scenes, "
+                 "invisible openings)",
                  fontsize=10)
     fig.tight_layout(rect=(0, 0, 0.83, 0.95))
     path.parent.mkdir(parents=True, exist_ok=True)
