@@ -12,7 +12,7 @@ VARIANT_LABELS = {
     "raw": "raw (no code)",
     "rgbb_noshift": "rgbb_noshift (code columns)",
     "full": "full (code + shift)",
-    "random_code": "random_code (random 4-colour code + shift)",
+    "random_code": "random_code (random code + shift)",
     "floor_constant": "floor: constant answer",
     "floor_random": "floor: random training layout",
 }
@@ -162,11 +162,11 @@ def readout_plot(result: Mapping[str, Any], path: Path) -> Optional[Path]:
     h2, l2 = axes[2].get_legend_handles_labels()
     handles += [h for h, lab in zip(h2, l2) if lab.startswith("chance")]
     labels += [lab for lab in l2 if lab.startswith("chance")]
-    fig.legend(handles, labels, loc="center left", bbox_to_anchor=(0.83, 0.5), fontsize=8, frameon=False)
+    fig.legend(handles, labels, loc="center left", bbox_to_anchor=(0.82, 0.5), fontsize=8, frameon=False)
     fig.suptitle("Tier 1 read-out: layout F1 and token AUC of a set head on the point tokens (reading scenes, "
                  "invisible openings)",
                  fontsize=10)
-    fig.tight_layout(rect=(0, 0, 0.83, 0.95))
+    fig.tight_layout(rect=(0, 0, 0.82, 0.95))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
