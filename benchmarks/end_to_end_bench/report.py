@@ -67,7 +67,8 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
     for uid, line in sorted(units.items(), key=order):
         u, res = line["unit"], line["result"]
         s = res["summary"]
-        partial = bool(res.get("partial") or res.get("stopped"))
+        # stopped by the deadline after its last planned repeat is complete, not partial
+        partial = bool(res.get("partial") or (res.get("stopped") and s.get("n_repeats", 0) < u.get("repeats", 0)))
         if u["kind"] == "infer":
             enc = by_encoder.setdefault(u["encoder"], {"tokens": {}, "peak_ratio": None})
             for t, row in s["tokens"].items():
@@ -127,7 +128,8 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
         "train": train,
         "train_by_encoder": train_by_encoder,
         "unit_summaries": {uid: {"unit": line["unit"], "summary": line["result"]["summary"],
-                                 "partial": bool(line["result"].get("partial") or line["result"].get("stopped")),
+                                 "partial": bool(line["result"].get("partial") or (line["result"].get("stopped") and
+                                                 line["result"]["summary"].get("n_repeats", 0) < line["unit"].get("repeats", 0))),
                                  "seconds": line["result"].get("seconds"),
                                  "load_average_at_end": line["result"].get("load_average_at_end")}
                            for uid, line in sorted(units.items())},
