@@ -123,14 +123,18 @@ def _load_script():
     return mod
 
 
-def test_tier2_two_steps_through_the_gpu_command_on_cpu(tmp_path, monkeypatch):
+def test_tiers_1_and_2_through_the_gpu_command_on_cpu(tmp_path, monkeypatch):
+    """The GPU command's own code path at tiny size: tier 1 (2 read-out steps) and tier 2 (2 LLM steps per arm)."""
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     script = _load_script()
     out = tmp_path / "gpu"
-    assert script.main(["--tiny", "--device", "cpu", "--tier2_only", "--out", str(out), "--work",
-                        str(tmp_path / "work")]) == 0
+    assert script.main(["--tiny", "--device", "cpu", "--out", str(out), "--work", str(tmp_path / "work")]) == 0
     ev = json.loads((out / "evidence.json").read_text())
-    assert ev["device_name"].startswith("cpu") and ev["tier1"]["status"].startswith("not run")
+    assert ev["device_name"].startswith("cpu")
+    if script.find_readout() is not None:
+        assert ev["tier1"]["status"] == "ok" and set(ev["tier1"]["result"]["readout"]) == {"raw", "rgbb_noshift"}
+    else:
+        assert ev["tier1"]["status"].startswith("not run")
     llm = json.loads((out / "llm.json").read_text())
     assert set(llm) >= {"gate", "llm", "floors", "config", "machine", "wall_time_s"}
     assert set(llm["llm"]) == {"raw", "rgbb_noshift"}
