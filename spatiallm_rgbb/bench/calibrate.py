@@ -227,7 +227,7 @@ def _door_attention_ratio(model, capture: TokenCapture, attentions, clouds: torc
     if not attentions or attentions[0] is None or not spans:
         raise RuntimeError("the host returned no attention weights (output_attentions under eager attention)")
     start, n_points = spans[0][0], spans[0][1]
-    token_of_row = capture.token_of_row(int(clouds.shape[1])).numpy()
+    token_of_row = capture.token_of_row(int(clouds.shape[1])).cpu().numpy()
     voxel = voxel_targets(loaded, cfg)
     if len(voxel["door"]) != len(token_of_row):
         raise RuntimeError(f"scene {loaded.scene_id}: {len(voxel['door'])} voxel targets for {len(token_of_row)} rows")

@@ -255,19 +255,6 @@ def stream(cfg: LLMConfig, tokenizer, seed: int, code: str = "semantic", base: i
 
 
 # ============================================================================================== warm start
-def token_of_row(capture: TokenCapture, n_rows: int) -> torch.Tensor:
-    """:meth:`TokenCapture.token_of_row` with the index on the encoder's device (CUDA-safe)."""
-    for point in capture.points:
-        chain = [point]
-        while "pooling_parent" in chain[-1].keys():
-            chain.append(chain[-1]["pooling_parent"])
-        if chain[-1]["feat"].shape[0] != n_rows or point["feat"].shape[0] != capture.tokens.shape[0]:
-            continue
-        index = torch.arange(n_rows, device=point["feat"].device)
-        for p in reversed(chain[:-1]):
-            index = p["pooling_inverse"].to(index.device)[index]
-        return index
-    raise RuntimeError(f"no encoder call over all {n_rows} input rows with {capture.tokens.shape[0]} tokens")
 
 
 def warm_dir(cfg: LLMConfig) -> Path:
@@ -315,7 +302,7 @@ def warm_encoder(cfg: LLMConfig, tokenizer, device="cpu", log: Log = print) -> D
         with autocast(device, cfg.bf16):
             model(input_ids=ids, point_clouds=rows[None])
         tokens = capture.tokens.float()
-        tok = token_of_row(capture, rows.shape[0])
+        tok = capture.token_of_row(rows.shape[0])
         y = torch.zeros(tokens.shape[0], 4, device=device)
         y[tok, groups.long()] = 1.0  # the token holds a row of group g
         pos = y.mean(0).clamp_min(1e-3)

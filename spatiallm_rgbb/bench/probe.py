@@ -159,16 +159,17 @@ class TokenCapture:
         self.tokens, self.points = None, []
 
     def token_of_row(self, n_rows: int) -> torch.Tensor:
-        """(n_rows,) token index of each input row, from the encoder call over all ``n_rows`` rows."""
+        """(n_rows,) token index of each input row, from the encoder call over all ``n_rows`` rows (on the encoder's
+        device: CUDA-safe)."""
         for point in self.points:
             chain = [point]
             while "pooling_parent" in chain[-1].keys():
                 chain.append(chain[-1]["pooling_parent"])
             if chain[-1]["feat"].shape[0] != n_rows or point["feat"].shape[0] != self.tokens.shape[0]:
                 continue
-            index = torch.arange(n_rows)
+            index = torch.arange(n_rows, device=point["feat"].device)
             for p in reversed(chain[:-1]):
-                index = p["pooling_inverse"][index]
+                index = p["pooling_inverse"].to(index.device)[index]
             return index
         raise RuntimeError(f"no encoder call over all {n_rows} input rows with {self.tokens.shape[0]} tokens")
 
@@ -180,7 +181,7 @@ class TokenCapture:
 
 def token_labels(token_of_row: torch.Tensor, n_tokens: int, voxel: Mapping[str, np.ndarray]) -> Dict[str, np.ndarray]:
     """Per token: each target (any of its rows) and the set of openings it holds (as a list of arrays)."""
-    t = token_of_row.numpy()
+    t = token_of_row.cpu().numpy()
     out = {}
     for name in PROBE_TARGETS:
         flag = np.zeros(n_tokens, dtype=bool)

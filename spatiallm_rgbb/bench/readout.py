@@ -158,19 +158,6 @@ def augment_rows(rows: torch.Tensor, targets: SceneTargets, rng: np.random.Gener
 
 
 # ============================================================================================== the model
-def token_of_row(capture: TokenCapture, n_rows: int) -> torch.Tensor:
-    """(n_rows,) token index of each input row (as :meth:`TokenCapture.token_of_row`, on the tokens' device)."""
-    for point in capture.points:
-        chain = [point]
-        while "pooling_parent" in chain[-1].keys():
-            chain.append(chain[-1]["pooling_parent"])
-        if chain[-1]["feat"].shape[0] != n_rows or point["feat"].shape[0] != capture.tokens.shape[0]:
-            continue
-        index = torch.arange(n_rows, device=capture.tokens.device)
-        for p in reversed(chain[:-1]):
-            index = p["pooling_inverse"][index]
-        return index
-    raise RuntimeError(f"no encoder call over all {n_rows} input rows with {capture.tokens.shape[0]} tokens")
 
 
 def encode(model, capture: TokenCapture, rows: torch.Tensor, device: torch.device) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -182,7 +169,7 @@ def encode(model, capture: TokenCapture, rows: torch.Tensor, device: torch.devic
     rows = rows.to(device)
     model.forward_point_cloud(rows, device, torch.float32)
     tokens = capture.tokens
-    index = token_of_row(capture, rows.shape[0])
+    index = capture.token_of_row(rows.shape[0])
     n = tokens.shape[0]
     sums = torch.zeros(n, 3, device=device).index_add_(0, index, rows[:, 3:6].float())
     counts = torch.zeros(n, device=device).index_add_(0, index, torch.ones(len(index), device=device))
