@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from typing import Any, Dict, List, Optional
 
 from .constants import GOALS, RECIPES
@@ -42,7 +44,7 @@ def extrapolate(repeats: List[Dict[str, Dict[str, Any]]], measured: int, target:
     rs, fl = spread(ratios), spread([1 + f * e for e in shares])
     return {"ratio": _r(rs["median"]), "iqr": [_r(rs["q1"]), _r(rs["q3"])], "floor": _r(fl["median"]),
             "encoder_share": _r(spread(shares)["median"]), "n": rs["n"],
-            "wall_s": _r(spread([total(r["unwrapped"], "wall_s") for r in repeats])["median"], 1),
+            "wall_s": _secs(spread([total(r["unwrapped"], "wall_s") for r in repeats])["median"]),
             "ratio_to_floor": None if rs["median"] is None else _r(rs["median"] / fl["median"]),
             "extrapolated_from_tokens": measured,
             "method": "prefill + measured decode time per token x (tokens - 1), per run; not measured"}
@@ -50,6 +52,17 @@ def extrapolate(repeats: List[Dict[str, Dict[str, Any]]], measured: int, target:
 
 def _r(x: Optional[float], n: int = 4) -> Optional[float]:
     return None if x is None else round(float(x), n)
+
+
+def _secs(x: Optional[float]) -> Optional[float]:
+    """Seconds to 1 decimal, or to 3 significant digits where that needs more decimals (a fast tiny run's time
+    must not round to 0)."""
+    if x is None:
+        return None
+    x = float(x)
+    if x == 0.0 or not math.isfinite(x):
+        return x
+    return round(x, max(1, 2 - int(math.floor(math.log10(abs(x))))))
 
 
 def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, Any]:
@@ -74,8 +87,8 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
             for t, row in s["tokens"].items():
                 if t not in enc["tokens"] or int(u["tokens"]) == int(t):  # a token count's own unit wins
                     enc["tokens"][t] = {"ratio": _r(row["ratio"]), "floor": _r(row["floor"]),
-                                        "iqr": [_r(x) for x in row["iqr"]], "wall_s": _r(row["wall_s"], 1),
-                                        "wrapped_wall_s": _r(row["wrapped_wall_s"], 1),
+                                        "iqr": [_r(x) for x in row["iqr"]], "wall_s": _secs(row["wall_s"]),
+                                        "wrapped_wall_s": _secs(row["wrapped_wall_s"]),
                                         "ratio_to_floor": _r(row["ratio_to_floor"]),
                                         "encoder_share": _r(row["encoder_share"]), "wall_ratio": _r(row["wall_ratio"]),
                                         "n": row["n"], "points": u["points"], "partial": partial,
@@ -95,8 +108,8 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
                    "peak_ratio": _r(auto.get("peak_ratio")), "trainable": auto.get("trainable"),
                    "iqr": [_r(x) for x in auto.get("iqr", [None, None])],
                    "ratio_to_floor": _r(auto.get("ratio_to_floor")), "encoder_share": _r(s["encoder_share"]),
-                   "wall_ratio": _r(auto.get("wall_ratio")), "unwrapped_step_s": _r(s["unwrapped_step_s"], 1),
-                   "unwrapped_step_wall_s": _r(s["unwrapped_step_wall_s"], 1),
+                   "wall_ratio": _r(auto.get("wall_ratio")), "unwrapped_step_s": _secs(s["unwrapped_step_s"]),
+                   "unwrapped_step_wall_s": _secs(s["unwrapped_step_wall_s"]),
                    "unwrapped_peak_bytes": s["unwrapped_peak_bytes"], "host_trainable": s["host_trainable"],
                    "optimizer": auto.get("optimizer"), "optimizer_groups": auto.get("optimizer_groups"),
                    "n": auto.get("n"), "points": u["points"], "partial": partial,
