@@ -193,6 +193,17 @@ def token_labels(token_of_row: torch.Tensor, n_tokens: int, voxel: Mapping[str, 
 
 
 # ============================================================================================== scenes
+def true_and_random_rows(loaded, cfg: BenchConfig, control: Callable[[np.ndarray, int], np.ndarray], index: int):
+    """A loaded record preprocessed twice: with its true groups and with the random-code control's groups (the
+    same voxel rows, only the code columns differ; raises if they do not)."""
+    groups = np.asarray(loaded.groups)
+    pre = preprocess_point_cloud(loaded.points, loaded.colors, groups=groups, num_bins=cfg.num_bins)
+    rnd = preprocess_point_cloud(loaded.points, loaded.colors, groups=control(groups, index), num_bins=cfg.num_bins)
+    if not np.array_equal(pre.point_cloud[:, :HOST_COLUMNS], rnd.point_cloud[:, :HOST_COLUMNS]):
+        raise RuntimeError(f"scene {loaded.scene_id}: the random code changed the voxel rows")
+    return pre, rnd
+
+
 def probe_scenes(records: Sequence, cfg: BenchConfig, split: str) -> List[Dict[str, Any]]:
     """Per scene: host rows with the true code (``rows``), with a random code (``rows_random``), voxel targets,
     and the scene's furniture count and opening widths (for the slices)."""
@@ -200,11 +211,7 @@ def probe_scenes(records: Sequence, cfg: BenchConfig, split: str) -> List[Dict[s
     out = []
     for index, rec in enumerate(records):
         loaded = rec.load()
-        groups = np.asarray(loaded.groups)
-        pre = preprocess_point_cloud(loaded.points, loaded.colors, groups=groups, num_bins=cfg.num_bins)
-        rnd = preprocess_point_cloud(loaded.points, loaded.colors, groups=control(groups, index), num_bins=cfg.num_bins)
-        if not np.array_equal(pre.point_cloud[:, :9], rnd.point_cloud[:, :9]):
-            raise RuntimeError(f"scene {rec.scene_id}: the random code changed the voxel rows")
+        pre, rnd = true_and_random_rows(loaded, cfg, control, index)
         lay = loaded.layout
         out.append({"id": rec.scene_id, "rows": torch.as_tensor(pre.point_cloud, dtype=torch.float32),
                     "rows_random": torch.as_tensor(rnd.point_cloud, dtype=torch.float32),

@@ -39,7 +39,6 @@ import torch
 
 from .. import RGBBConfig, get_plugin, is_wrapped, wrap
 from ..data.dataset import training_layout_text
-from ..data.preprocess import preprocess_point_cloud
 from ..layout.entities import grid_size
 from ..method import regularized_loss, regularizer_terms
 from .config import BenchConfig
@@ -47,7 +46,7 @@ from .decode import decode_to_layout
 from .evaluate import evaluate_predictions
 from .hosts import build_host
 from .io import write_json, write_text
-from .probe import TokenCapture, auc_score, voxel_targets
+from .probe import TokenCapture, auc_score, true_and_random_rows, voxel_targets
 from .readout_head import (
     ReadoutHead, SceneTargets, decode_output, layout_targets, rotate_targets, set_loss, translate_targets,
 )
@@ -117,9 +116,7 @@ def readout_scenes(records: Sequence, cfg: BenchConfig, split: str) -> List[Dict
     out = []
     for index, rec in enumerate(records):
         loaded = rec.load()
-        groups = np.asarray(loaded.groups)
-        pre = preprocess_point_cloud(loaded.points, loaded.colors, groups=groups, num_bins=cfg.num_bins)
-        rnd = preprocess_point_cloud(loaded.points, loaded.colors, groups=control(groups, index), num_bins=cfg.num_bins)
+        pre, rnd = true_and_random_rows(loaded, cfg, control, index)
         offset = np.asarray(pre.offset, dtype=np.float64)
         shifted = loaded.layout.copy()
         shifted.translate(-offset)
