@@ -9,11 +9,14 @@ Two small hook objects (attached by :class:`~spatiallm_rgbb.hooks.runtime.HookRu
   popped here only.
 - :class:`StemCodeHook` on the stem Linear adds ``code @ W_code^T`` to the stem's output
   (:func:`spatiallm_rgbb.method.code_stem_term`). ``W_code`` (stem width x 3) is the plugin's own parameter
-  (``rgbb.code_stem.weight``), so the host's weights keep their keys and shapes.
+  (``rgbb.code_stem.weight``), so the host's weights keep their keys and shapes. Under
+  ``RGBBConfig.train_code_stem="auto"`` a training call with a frozen encoder adds the term with ``W_code``
+  detached, so no backward runs through the frozen encoder for it (``BackboneCallHook._code_grad``).
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, Optional, Tuple
 
 import torch
@@ -24,7 +27,12 @@ from ..method import code_stem_term, code_term_share
 from .runtime import ModelHook
 from .state import CallFrame, CallState
 
-__all__ = ["BackboneCallHook", "StemCodeHook"]
+__all__ = ["BackboneCallHook", "StemCodeHook", "encoder_trains"]
+
+
+def encoder_trains(encoder: nn.Module) -> bool:
+    """Whether any parameter of the point encoder requires grad (the plugin's parameters are not the encoder's)."""
+    return any(p.requires_grad for p in encoder.parameters())
 
 
 class BackboneCallHook(ModelHook):
@@ -76,8 +84,33 @@ class BackboneCallHook(ModelHook):
                 f"{base + NUM_CODE_CHANNELS} (raw attributes + RGBB code)"
             )
         self.plugin.ensure_float32()
-        state.push(CallFrame(data=data, codes=codes, scene=self.backbone_adapter.scene_index(data), inner=inner))
+        parent = state.top()
+        code_grad = parent.code_grad if inner and parent is not None else self._code_grad(module)
+        state.push(CallFrame(data=data, codes=codes, scene=self.backbone_adapter.scene_index(data), inner=inner,
+                             code_grad=code_grad))
         return new_args
+
+    def _code_grad(self, module: nn.Module) -> bool:
+        """``train_code_stem="auto"`` at a top-level call: ``W_code`` takes a gradient only while the encoder
+        trains. ``wrap`` / ``apply_freezing`` / ``apply_lora`` already set its ``requires_grad`` so; an encoder
+        frozen by hand afterwards is caught here (``W_code`` enters detached, with one warning)."""
+        plugin = self.plugin
+        weight = plugin.code_stem.weight
+        if plugin.config.train_code_stem != "auto" or not weight.requires_grad or not torch.is_grad_enabled():
+            return True
+        if encoder_trains(module):
+            return True
+        if not getattr(plugin, "_warned_code_detached", False):
+            plugin._warned_code_detached = True
+            warnings.warn(
+                "RGBBConfig.train_code_stem='auto': the point encoder has no trainable parameter, so the stem's code "
+                "columns get no gradient (it would run back through the whole frozen encoder) and keep their values; "
+                "their requires_grad is still True because the encoder was frozen after wrap. Call "
+                "spatiallm_rgbb.train.apply_freezing(model, recipe), or get_plugin(model).set_trainable(True, "
+                "host=model) after freezing, so requires_grad says so (DDP with find_unused_parameters=False needs "
+                "it); set train_code_stem=True to train them through the frozen encoder anyway",
+                UserWarning, stacklevel=2)
+        return False
 
     def post_forward(self, module: nn.Module, args: Tuple[Any, ...], output: Any) -> Any:
         frame = self.state.pop()
@@ -108,7 +141,8 @@ class StemCodeHook(ModelHook):
                 "the RGBB feature hook needs the stem to see every input point once"
             )
         codes = frame.codes if frame.codes is not None else output.new_zeros(output.shape[0], NUM_CODE_CHANNELS)
-        term = code_stem_term(codes, self.plugin.code_stem.weight, output)
+        weight = self.plugin.code_stem.weight
+        term = code_stem_term(codes, weight if frame.code_grad else weight.detach(), output)
         if frame.codes is not None and not frame.inner:
             self.state.code_usage = {"code_stem_norm": self.plugin.code_stem_norm(),
                                      "code_stem_share": code_term_share(term, output, frame.codes)}

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from ..method import NUM_GROUPS, SceneStats, SemanticShift, budget_mask, mean_pool
+from .feature import encoder_trains
 from .state import CallFrame, CallState
 
 __all__ = ["SemanticShiftStage"]
@@ -117,7 +118,7 @@ class SemanticShiftStage:
         mode = self.config.prototype_grad
         if mode == "always":
             return nullcontext()
-        if mode == "never" or not any(p.requires_grad for p in module.parameters()):
+        if mode == "never" or not encoder_trains(module):
             return torch.no_grad()
         return nullcontext()
 

@@ -31,6 +31,8 @@ class CallFrame:
         scene: (n,) long scene index of each input point.
         inner: whether this is a class-filtered pass issued by the shift stage.
         stage_batch: (n_tokens,) scene index of the final stage's tokens, captured during the call.
+        code_grad: whether the code term may carry a gradient to ``W_code`` in this call (False: ``W_code`` enters
+            detached, ``RGBBConfig.train_code_stem="auto"`` with a frozen encoder).
     """
 
     data: Mapping
@@ -38,6 +40,7 @@ class CallFrame:
     scene: torch.Tensor
     inner: bool
     stage_batch: Optional[torch.Tensor] = None
+    code_grad: bool = True
 
     @property
     def num_points(self) -> int:

@@ -36,6 +36,7 @@ class ConfigTypeError(TypeError, ValueError):
 PrototypePasses = Literal["auto", "batched", "separate"]
 PrototypeGrad = Literal["auto", "always", "never"]
 CodeInit = Literal["matched", "linear", "zero"]
+TrainCodeStem = Literal["auto", True, False]
 
 # the fields every format-1 rgbb_config.json carries: the first save_adapter (2026-12-12) wrote exactly these
 # (plus "extra"); the prototype options and train_code_stem came later and default when absent
@@ -114,6 +115,11 @@ def check_field(name: str, value: Any) -> Any:
         if not isinstance(value, bool):
             raise ConfigTypeError(f"RGBBConfig.{name} must be True or False, got {type(value).__name__} {value!r}")
         return value
+    if kind == "literal" and any(isinstance(c, bool) for c in choices):  # e.g. True / False / "auto"
+        if not any(type(value) is type(c) and value == c for c in choices):
+            shown = ", ".join(repr(c) for c in choices)
+            raise ConfigTypeError(f"RGBBConfig.{name} must be one of {shown}, got {type(value).__name__} {value!r}")
+        return value
     if kind in ("str", "literal"):
         if not isinstance(value, str) or not value:
             expected = "a non-empty string or None" if optional else "a non-empty string"
@@ -167,11 +173,14 @@ class RGBBConfig:
                                                "group and scene enter the filtered passes (a seeded random "
                                                "choice); None (default) is exact", "live", check=">=1")
     prototype_seed: int = _f(0, "seed of the prototype_point_budget choice; >= 0", "live", check=">=0")
-    train_code_stem: bool = _f(True, "whether the stem's 3 code columns train; False keeps them fixed (zero for a "
-                               "new adapter, the saved values for a loaded one): the code then acts only through "
-                               "the class-filtered passes and the shift, and with a frozen encoder nothing "
-                               "back-propagates into the encoder (the cheapest recipe). True is the paper's "
-                               "method", "set_trainable")
+    train_code_stem: TrainCodeStem = _f("auto", "whether the stem's 3 code columns train: 'auto' (default) trains "
+                                        "them exactly when some point-encoder parameter trains (full fine-tune, "
+                                        "freeze_language_tower) and keeps them at their values with a frozen "
+                                        "encoder (freeze_point_tower, train_proj_only, LoRA), where their "
+                                        "gradient would back-propagate through the whole frozen encoder; True "
+                                        "always trains them (the paper's method), False never does; a fixed "
+                                        "code still enters the encoder through its start (code_init) and acts "
+                                        "through the class-filtered passes and the shift", "set_trainable")
     code_init: CodeInit = _f("linear", "how the stem's 3 new code columns start in a new adapter: 'matched' "
                              "(uniform, with the RMS of the host stem's own input columns), 'linear' (as "
                              "torch.nn.Linear starts a stem with 3 more inputs: uniform in +-1/sqrt(base + 3)) or "

@@ -15,6 +15,7 @@ from torch import nn
 
 from .codes import NUM_CODE_CHANNELS
 from .config import RGBBConfig
+from .hooks.feature import encoder_trains
 from .hooks.runtime import HookRuntime
 from .hooks.state import CallState
 from .method import SemanticShift
@@ -110,12 +111,26 @@ class RGBBAdapterModule(nn.Module):
         """Frobenius norm of ``W_code`` (stem width x 3), detached: how far the code columns are from zero."""
         return self.code_stem.weight.detach().norm()
 
-    def set_trainable(self, enabled: bool = True) -> None:
-        """``requires_grad = enabled`` on every plugin parameter, except the stem's code columns when the config
-        says ``train_code_stem=False`` (they stay frozen)."""
+    def code_columns_train(self, encoder: Optional[nn.Module]) -> bool:
+        """Whether the stem's code columns should train beside ``encoder`` (``RGBBConfig.train_code_stem``).
+
+        ``True`` / ``False`` as set; ``"auto"``: exactly when some parameter of ``encoder`` requires grad (with a
+        frozen encoder their gradient would run back through all of it). ``encoder=None`` (unknown) under
+        ``"auto"`` counts as training: the forward then checks the encoder itself (see the feature hook).
+        """
+        setting = self.config.train_code_stem
+        if setting != "auto":
+            return bool(setting)
+        return encoder is None or encoder_trains(encoder)
+
+    def set_trainable(self, enabled: bool = True, host: Optional[nn.Module] = None) -> None:
+        """``requires_grad = enabled`` on every plugin parameter; the stem's code columns as
+        :meth:`code_columns_train` decides for the point encoder of ``host`` (the wrapped model: ``wrap``,
+        ``apply_freezing`` and ``apply_lora`` pass it after setting the host's own flags)."""
         for p in self.parameters():
             p.requires_grad_(bool(enabled))
-        self.code_stem.weight.requires_grad_(bool(enabled) and bool(self.config.train_code_stem))
+        encoder = getattr(host, self.config.backbone_attr, None) if host is not None else None
+        self.code_stem.weight.requires_grad_(bool(enabled) and self.code_columns_train(encoder))
 
     def _apply(self, fn, *args, **kwargs):
         """Follow every conversion except a change of floating dtype: the plugin stays float32.

@@ -126,7 +126,7 @@ def attach(model: nn.Module, config: RGBBConfig) -> RGBBAdapterModule:
         adapter_name=backbone_adapter.name,
     ).to(device=stem.weight.device, dtype=torch.float32)
     plugin.init_code_columns(stem.weight)  # config.code_init; a saved adapter loaded after this overwrites them
-    plugin.set_trainable(True)  # every plugin parameter, the code columns unless config.train_code_stem is False
+    plugin.set_trainable(True, host=model)  # every plugin parameter; the code columns as config.train_code_stem says
     for name, _ in plugin.named_parameters(prefix=PLUGIN_ATTR):
         bad = [s for s in FORBIDDEN_SUBSTRINGS if s in name]
         if bad:  # a guard for future edits: freezing recipes would silently freeze this parameter

@@ -97,16 +97,19 @@ def test_training_rows_per_recipe(run):
         for key in ("step_ratio", "step_floor", "peak_ratio", "trainable"):
             assert row[key] is not None, (recipe, key)
         assert row["step_ratio"] > 0 and row["peak_ratio"] > 0 and row["step_floor"] >= 1.0
-        assert row["trainable"]["plugin_trainable"] == row["trainable"]["plugin_total"]  # the defaults train all
+        # the defaults train every plugin parameter but, beside a frozen encoder, the 3 x 16 code columns
+        fixed = 0 if recipe == "full" else 3 * 16
+        assert row["trainable"]["plugin_trainable"] == row["trainable"]["plugin_total"] - fixed, recipe
     # what the host trains per recipe: everything > LLM + projector > the projector only
     assert rows["full"]["host_trainable"] > rows["freeze_point_tower"]["host_trainable"] > rows["train_proj_only"]["host_trainable"] > 0
     # a frozen encoder adds nothing to the unwrapped step's encoder share but its forward; trained, its backward too
     assert rows["full"]["encoder_share"] > 0 and rows["freeze_point_tower"]["encoder_share"] > 0
-    # the cheaper paths: the code columns fixed (3 x stem width fewer plugin parameters), filtered passes no-grad
+    # the other exact paths: the code columns trained through the frozen encoder, filtered passes no-grad
     stem = report["train_by_encoder"]["sonata"]["freeze_point_tower"]
-    fixed = stem["variants"]["codefrozen"]["trainable"]["plugin_trainable"]
-    assert rows["freeze_point_tower"]["trainable"]["plugin_trainable"] - fixed == 3 * 16
-    assert stem["variants"]["codefrozen"]["encoder_backward_s"] == 0.0  # nothing back-propagates into the encoder
+    trained = stem["variants"]["codetrained"]
+    assert trained["trainable"]["plugin_trainable"] == trained["trainable"]["plugin_total"]
+    assert trained["encoder_backward_s"] > 0.0  # the code's gradient back-propagates through the frozen encoder
+    assert stem["encoder_backward_s"] == 0.0  # the defaults: nothing does
     assert rows["full"]["variants"]["nograd"]["trainable"]["plugin_trainable"] == rows["full"]["trainable"]["plugin_trainable"]
     assert rows["freeze_point_tower"]["optimizer_groups"]
 
@@ -123,7 +126,7 @@ def test_goals_and_tables(run):
     out, report = run
     goals = report["goals"]
     assert goals and all(isinstance(g["met"], bool) for g in goals)
-    assert any(g["goal"].startswith("train sonata freeze_point_tower [codefrozen]") for g in goals)
+    assert any(g["goal"].startswith("train sonata freeze_point_tower [codetrained]") for g in goals)
     text = out.with_suffix(".txt").read_text()
     assert "| one scene, 0k points, prefill + 4 new tokens, sonata |" in text
     assert "Trainer step, `train_proj_only`" in text

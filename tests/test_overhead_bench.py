@@ -58,7 +58,7 @@ def test_variant_switcher_alternates_one_model_with_identical_plugin_weights(hos
     switcher = bench.VariantSwitcher(host)
     switcher.set("auto")
     first = {k: v.clone() for k, v in rgbb.get_plugin(host).state_dict().items()}
-    for variant in ("separate", "codefrozen", "approx@64", "auto"):
+    for variant in ("separate", "codefrozen", "codetrained", "approx@64", "auto"):
         switcher.set(variant)
         plugin = rgbb.get_plugin(host)
         assert plugin.config.to_dict() == bench.variant_config(variant).to_dict()

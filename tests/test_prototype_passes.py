@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from torch import nn
@@ -78,7 +80,7 @@ def test_frozen_encoder_runs_the_filtered_passes_without_autograd():
     torch.manual_seed(0)
     host = Host(sonata_like_tiny())
     host.point_backbone.requires_grad_(False)
-    rgbb.wrap(host)
+    rgbb.wrap(host, rgbb.RGBBConfig(train_code_stem=True))  # "auto" would keep W_code out of the frozen encoder
     plugin = rgbb.get_plugin(host)
     grad_modes = []
     host.point_backbone.register_forward_pre_hook(lambda m, a: grad_modes.append(torch.is_grad_enabled()))
@@ -136,3 +138,61 @@ def test_frozen_code_stem_with_frozen_encoder_keeps_the_backward_out_of_the_enco
     assert reached[True] >= 1 and reached[False] == 0
     with pytest.raises(ValueError, match="train_code_stem"):
         rgbb.RGBBConfig(train_code_stem="yes")
+
+
+def _stem_backward_calls(host, rows) -> int:
+    calls = []
+    handle = host.point_backbone.embedding.stem.linear.register_full_backward_hook(lambda m, gi, go: calls.append(1))
+    host.point_proj(host.point_backbone(_input(rows))).square().sum().backward()
+    handle.remove()
+    return len(calls)
+
+
+def test_auto_code_stem_trains_exactly_when_the_encoder_trains():
+    """train_code_stem="auto" (the default): wrap / apply_freezing / apply_lora set W_code's requires_grad to
+    whether the point encoder trains; an encoder frozen by hand after wrap is caught at the forward (W_code enters
+    detached, one warning), so no backward runs through the frozen encoder in any of them."""
+    from spatiallm_rgbb.train import apply_freezing
+
+    assert rgbb.RGBBConfig().train_code_stem == "auto"
+    s = make_scene(600, seed=26)
+    rows = append_groups(s["rows"], s["groups"])
+    torch.manual_seed(0)
+    host = Host(sonata_like_tiny())
+    rgbb.wrap(host)
+    plugin = rgbb.get_plugin(host)
+    start = plugin.code_stem.weight.detach().clone()
+    assert start.abs().sum() > 0  # the linear start: a fixed code still enters the stem
+    assert plugin.code_stem.weight.requires_grad  # the encoder trains at wrap
+    for recipe, trains in (("train_proj_only", False), ("freeze_point_tower", False), ("full", True),
+                           ("freeze_language_tower", True)):
+        apply_freezing(host, recipe)
+        assert plugin.code_stem.weight.requires_grad is trains, recipe
+        plugin.zero_grad(set_to_none=True)
+        assert (_stem_backward_calls(host, rows) >= 1) is trains, recipe
+        assert (plugin.code_stem.weight.grad is not None) is trains, recipe
+        assert all(p.grad is not None for p in plugin.shift.deltas.parameters()), recipe
+    # frozen by hand after wrap: requires_grad still True, the forward detaches W_code and warns once
+    apply_freezing(host, "full")
+    host.point_backbone.requires_grad_(False)
+    plugin.zero_grad(set_to_none=True)
+    with pytest.warns(UserWarning, match="train_code_stem='auto'.*set_trainable"):
+        assert _stem_backward_calls(host, rows) == 0
+    assert plugin.code_stem.weight.requires_grad and plugin.code_stem.weight.grad is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once only
+        _stem_backward_calls(host, rows)
+    plugin.set_trainable(True, host=host)
+    assert not plugin.code_stem.weight.requires_grad
+    torch.testing.assert_close(plugin.code_stem.weight.detach(), start, atol=0, rtol=0)
+    # the same output as True / False would give: detaching changes no value
+    out_auto = host.point_proj(host.point_backbone(_input(rows)))  # grad enabled: the detached path
+    plugin.config.train_code_stem = True
+    plugin.set_trainable(True, host=host)
+    out_true = host.point_proj(host.point_backbone(_input(rows)))
+    assert out_true.requires_grad
+    torch.testing.assert_close(out_auto, out_true, atol=0, rtol=0)
+    for bad in ("yes", None, 1, "Auto"):
+        with pytest.raises(TypeError, match="train_code_stem"):
+            rgbb.RGBBConfig(train_code_stem=bad)
+    rgbb.unwrap(host)

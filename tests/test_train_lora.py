@@ -49,7 +49,9 @@ def test_apply_lora_adapts_only_llm_projections_and_keeps_the_adapter_in_the_los
     assert sum(p.numel() for n, p in model.named_parameters() if "lora_" in n) == 2 * per_layer
     for name, p in model.named_parameters():
         n = _strip(name)
-        assert p.requires_grad == ("lora_" in n or n.startswith("rgbb.") or n.startswith("point_proj.")), n
+        # the code columns stay fixed: the point encoder is frozen under LoRA (train_code_stem="auto")
+        trains = "lora_" in n or (n.startswith("rgbb.") and n != "rgbb.code_stem.weight") or n.startswith("point_proj.")
+        assert p.requires_grad == trains, n
 
     model.train()
     state = rgbb.get_plugin(model).state
@@ -61,7 +63,8 @@ def test_apply_lora_adapts_only_llm_projections_and_keeps_the_adapter_in_the_los
     assert abs(float(terms["loss"] - terms["loss_ar"])) > 1e-4
     out.loss.backward()
     grads = {_strip(n): p.grad for n, p in model.named_parameters()}
-    assert grads["rgbb.code_stem.weight"].abs().sum() > 0
+    assert grads["rgbb.code_stem.weight"] is None  # fixed beside the frozen encoder: no backward through it
+    assert grads["rgbb.shift.router.2.weight"].abs().sum() > 0
     assert grads["point_proj.weight"].abs().sum() > 0
     assert grads["model.layers.0.self_attn.q_proj.lora_B.default.weight"].abs().sum() > 0
     assert grads["model.layers.0.self_attn.q_proj.base_layer.weight"] is None
@@ -161,8 +164,9 @@ def test_lora_trainable_parameters_and_optimizer_state_against_full_fine_tuning(
     assert _one_adamw_step(lora) == fp_lora.adam_state_bytes == 8 * fp_lora.trainable_params
     n_lora = sum(p.numel() for n, p in lora.named_parameters() if "lora_" in n)
     host = build_host()
-    assert fp_lora.trainable_params == n_lora + rgbb.count_plugin_parameters(host) + host.point_proj.weight.numel() + \
-        host.point_proj.bias.numel()
+    code_columns = rgbb.get_plugin(lora).code_stem.weight.numel()  # fixed: the encoder is frozen under LoRA
+    assert fp_lora.trainable_params == n_lora + rgbb.count_plugin_parameters(host) - code_columns + \
+        host.point_proj.weight.numel() + host.point_proj.bias.numel()
     assert fp_full.trainable_params == fp_full.total_params
     s = saving(fp_full, fp_lora)
     assert 0 < s["trainable_fraction_lora"] < 0.25 and s["train_state_saved_bytes"] > 0
@@ -174,8 +178,11 @@ def test_freezing_recipes_freeze_by_name_and_keep_the_plugin_trainable(recipe):
     counts = apply_freezing(host, recipe)
     forbidden = FREEZING_RECIPES[recipe]
     frozen = 0
+    encoder_trains = "point_backbone" not in forbidden
     for name, p in host.named_parameters():
-        if name.startswith("rgbb."):
+        if name == "rgbb.code_stem.weight":  # train_code_stem="auto": only beside a training encoder
+            assert p.requires_grad is encoder_trains, name
+        elif name.startswith("rgbb."):
             assert p.requires_grad, name
         else:
             assert p.requires_grad == (not any(s in name for s in forbidden)), name
@@ -183,8 +190,10 @@ def test_freezing_recipes_freeze_by_name_and_keep_the_plugin_trainable(recipe):
     # known answer on the reference host: the recipes freeze exactly these top-level parts
     parts = {"train_proj_only": ("point_backbone.", "model.", "lm_head."), "freeze_point_tower": ("point_backbone.",),
              "freeze_language_tower": ("model.", "lm_head."), "full": ()}[recipe]
-    assert frozen == counts["frozen"] == sum(p.numel() for n, p in host.named_parameters() if n.startswith(parts))
-    assert counts["plugin_trainable"] == rgbb.count_plugin_parameters(host)
+    assert frozen == sum(p.numel() for n, p in host.named_parameters() if n.startswith(parts))
+    code_columns = rgbb.get_plugin(host).code_stem.weight.numel()
+    assert counts["frozen"] == frozen + (0 if encoder_trains else code_columns)
+    assert counts["plugin_trainable"] == rgbb.count_plugin_parameters(host) - (0 if encoder_trains else code_columns)
     assert all(p.requires_grad for p in host.point_proj.parameters())
 
 
@@ -207,7 +216,8 @@ def test_spatiallm11_shapes_parameter_counts_and_saving():
     assert parts["lora"] == 24 * per_layer == 4_399_104
     assert parts["projector"] == 512 * 896 + 896
     assert 150_000 < parts["rgbb_plugin"] < 250_000  # "about 0.2M" at SpatialLM1.1 widths
-    assert rep["lora"]["trainable_params"] == parts["lora"] + parts["projector"] + parts["rgbb_plugin"]
+    # the 48 x 3 code columns stay fixed beside the frozen encoder (train_code_stem="auto")
+    assert rep["lora"]["trainable_params"] == parts["lora"] + parts["projector"] + parts["rgbb_plugin"] - 48 * 3
     assert rep["full"]["trainable_params"] == sum(v for k, v in parts.items() if k != "lora")
     assert rep["saving"]["train_state_saved_fraction"] > 0.99
 

@@ -17,11 +17,12 @@ RECIPES = ("full", "freeze_point_tower", "train_proj_only")
 QWEN2_VOCAB = 151_936
 DEFAULT_TOKENS = (600, 1500)
 DEFAULT_POINTS = 50_000
-#: training variants beside "unwrapped" and "auto" (the defaults) per recipe: the cheaper exact paths of the
-#: issue. "nograd": prototype_grad="never" (the code's gradient through the main pass only, filtered passes
-#: without autograd); "codefrozen": train_code_stem=False (the code columns fixed: nothing back-propagates into a
-#: frozen encoder)
-DEFAULT_EXTRA_VARIANTS = {"full": ("nograd",), "freeze_point_tower": ("codefrozen",), "train_proj_only": ("codefrozen",)}
+#: training variants beside "unwrapped" and "auto" (the defaults) per recipe: the other exact paths of the issue.
+#: "nograd": prototype_grad="never" (the code's gradient through the main pass only, filtered passes without
+#: autograd); "codetrained": train_code_stem=True (the code columns trained through the frozen encoder: the
+#: default before train_code_stem="auto", which keeps them fixed beside a frozen encoder)
+DEFAULT_EXTRA_VARIANTS = {"full": ("nograd",), "freeze_point_tower": ("codetrained",),
+                          "train_proj_only": ("codetrained",)}
 #: the issue's goals (item 3): CPU ratios against their floor 1 + f * e, GPU ratios absolute
 GOALS = {
     "cpu": {"infer_within_floor": 1.05, "step_within_floor": 1.05, "peak": 1.10},

@@ -113,6 +113,7 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
                    "unwrapped_peak_bytes": s["unwrapped_peak_bytes"], "host_trainable": s["host_trainable"],
                    "optimizer": auto.get("optimizer"), "optimizer_groups": auto.get("optimizer_groups"),
                    "n": auto.get("n"), "points": u["points"], "partial": partial,
+                   "encoder_backward_s": _r(auto.get("encoder_backward_s"), 2),
                    "variants": {v: {"step_ratio": _r(x["step_ratio"]), "iqr": [_r(y) for y in x["iqr"]],
                                     "ratio_to_floor": _r(x["ratio_to_floor"]), "peak_ratio": _r(x["peak_ratio"]),
                                     "trainable": x["trainable"], "n": x["n"],
@@ -194,7 +195,8 @@ def _iqr(iqr) -> str:
     return f" [{iqr[0]:.3f}-{iqr[1]:.3f}]"
 
 
-VARIANT_NAMES = {"nograd": "`prototype_grad=\"never\"`", "codefrozen": "`train_code_stem=False`"}
+VARIANT_NAMES = {"nograd": "`prototype_grad=\"never\"`", "codefrozen": "`train_code_stem=False`",
+                 "codetrained": "`train_code_stem=True` (the code columns trained through the frozen encoder)"}
 
 
 def table_lines(report: Dict[str, Any]) -> List[str]:

@@ -42,7 +42,7 @@ def approx_variant(budget: int) -> str:
 
 
 def check_variant(variant: str) -> str:
-    """``variant`` if it is "unwrapped", "auto", "separate", "nograd", "codefrozen" or "approx@<budget>"."""
+    """``variant`` if it is one of :data:`EXACT_VARIANTS` or "approx@<budget>"."""
     if variant in EXACT_VARIANTS:
         return variant
     if variant.startswith(APPROX_PREFIX) and variant[len(APPROX_PREFIX):].isdigit() and int(variant[len(APPROX_PREFIX):]) >= 1:
@@ -53,14 +53,17 @@ def check_variant(variant: str) -> str:
 def variant_config(variant: str):
     """The ``RGBBConfig`` of a wrapped variant: "auto" (the default), "separate" (one encoder call per group),
     "nograd" (``prototype_grad="never"``: filtered passes without autograd even when the encoder trains),
-    "codefrozen" (``train_code_stem=False``: the stem's code columns fixed, so with a frozen encoder nothing
-    back-propagates into the encoder),
+    "codefrozen" (``train_code_stem=False``: the stem's code columns always fixed; the default ``"auto"`` fixes them
+    only beside a frozen encoder), "codetrained" (``train_code_stem=True``: trained even through a frozen encoder,
+    the default before ``"auto"``),
     "approx@<budget>" (``prototype_point_budget=budget``)."""
     check_variant(variant)
     if variant == "auto":
         return RGBBConfig()
     if variant == "codefrozen":
         return RGBBConfig(train_code_stem=False)
+    if variant == "codetrained":
+        return RGBBConfig(train_code_stem=True)
     if variant == "separate":
         return RGBBConfig(prototype_passes="separate")
     if variant == "nograd":

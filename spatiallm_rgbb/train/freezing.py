@@ -14,8 +14,9 @@ recipe                     frozen (substring of the parameter name)   trains
 
 Names are the host's own (looked up through PEFT / DDP containers, whose ``base_model.model.`` prefix would
 otherwise match ``model`` everywhere). The plugin's ``rgbb.*`` parameters avoid those substrings on purpose and
-are always set trainable here, whatever the recipe (the stem's code columns only if
-``RGBBConfig.train_code_stem``). Unlike SpatialLM, which only ever freezes, every other parameter is set to
+are always set trainable here, whatever the recipe; the stem's code columns as ``RGBBConfig.train_code_stem``
+says (default ``"auto"``: only in the recipes that train the point encoder, ``full`` and
+``freeze_language_tower``). Unlike SpatialLM, which only ever freezes, every other parameter is set to
 ``not frozen``, so the result does not depend on what was trainable before.
 """
 
@@ -65,13 +66,14 @@ def apply_freezing(model: nn.Module, recipe: Optional[str] = "full") -> Dict[str
             "base weights; with LoRA choose what trains with apply_lora(train_projector=..., train_adapter=...)"
         )
     host = _host(model)
-    if carries_plugin(host):
-        getattr(host, PLUGIN_ATTR).set_trainable(True)  # honours RGBBConfig.train_code_stem
+    for name, p in host.named_parameters():
+        if not name.startswith(PLUGIN_ATTR + "."):  # the plugin's flags are set below
+            p.requires_grad_(not any(s in name for s in forbidden))
+    if carries_plugin(host):  # after the host's flags: train_code_stem="auto" follows the point encoder's
+        getattr(host, PLUGIN_ATTR).set_trainable(True, host=host)
     counts = {"trainable": 0, "frozen": 0, "plugin_trainable": 0}
     seen = set()
     for name, p in host.named_parameters():
-        if not name.startswith(PLUGIN_ATTR + "."):  # the plugin's flags were set above
-            p.requires_grad_(not any(s in name for s in forbidden))
         if id(p) in seen:
             continue
         seen.add(id(p))

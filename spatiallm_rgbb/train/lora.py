@@ -103,7 +103,7 @@ def route_tuner_through_call(peft_model: nn.Module) -> None:
 def _set_plugin_and_projector_trainable(host: nn.Module, train_adapter: bool, train_projector: bool) -> None:
     plugin = get_plugin(host)
     projector_attr = plugin.config.projector_attr
-    plugin.set_trainable(bool(train_adapter))  # honours RGBBConfig.train_code_stem
+    plugin.set_trainable(bool(train_adapter), host=host)  # the code columns as RGBBConfig.train_code_stem says
     for name, p in host.named_parameters():
         if name.startswith(projector_attr + "."):
             p.requires_grad_(bool(train_projector))
