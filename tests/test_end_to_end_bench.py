@@ -71,6 +71,7 @@ def test_inference_rows_per_forced_length(run):
         assert 1.0 < row["floor"] <= 1.0 + f  # 1 + f * e with 0 < e <= 1
         assert row["floor"] == pytest.approx(1.0 + f * row["encoder_share"], abs=2e-4)
         assert row["iqr"][0] <= row["ratio"] <= row["iqr"][1]
+        assert row["same_decode"]["ratio"] > 0 and row["same_decode"]["n"] == row["n"]
     assert report["infer_peak_ratio"] > 0
     # the plugin runs once per scene: one outermost encoder call per generate, wrapped or not
     enc = report["infer_by_encoder"]["sonata"]
@@ -192,3 +193,19 @@ def test_extrapolated_ratio_keeps_the_prefill_and_scales_the_decode():
     assert row["floor"] == pytest.approx(1 + 0.5 * 18 / (30 + 0.1 * 1499), abs=1e-4)
     assert row["wall_s"] == pytest.approx(2 * (30 + 0.1 * 1499), abs=0.1)
     assert "not measured" in row["method"]
+
+
+def test_same_decode_ratio_pools_the_decode_of_both_runs():
+    """Known answer: decode times 100 s (unwrapped) and 80 s (wrapped, the machine's noise), prefills 30 / 40 s:
+    the measured ratio (40 + 80) / (30 + 100) < 1, the pooled one (40 + 90) / (30 + 90)."""
+    def run(prefill, decode, t=600):
+        return {"tokens": {str(t): {"time_s": prefill + decode}}, "prefill_s": prefill}
+
+    repeats = [{"unwrapped": run(30.0, 100.0), "auto": run(40.0, 80.0)},
+               {"unwrapped": run(30.0, 90.0), "auto": run(40.0, 90.0)}]
+    row = bench.same_decode(repeats, 600)
+    assert row["n"] == 2
+    assert sorted(row["iqr"]) == row["iqr"]
+    assert row["ratio"] == pytest.approx(((40 + 90) / (30 + 90) + (40 + 90) / (30 + 90)) / 2, abs=1e-9)
+    assert row["decode_s_per_token"]["unwrapped"] == pytest.approx((100 / 599 + 90 / 599) / 2)
+    assert row["decode_s_per_token"]["wrapped"] == pytest.approx((80 / 599 + 90 / 599) / 2)

@@ -12,11 +12,11 @@ benchmark's (``benchmarks/overhead_bench``), imported, not copied.
 from .clock import Clock, EncoderClock
 from .constants import DEFAULT_EXTRA_VARIANTS, DEFAULT_TOKENS, GOALS, QWEN2_VOCAB, RECIPES, SCHEMA
 from .driver import main, parse_args, plan_units
-from .report import assemble, evaluate_goals, extrapolate, latest_results, summary_lines, table_lines
+from .report import assemble, evaluate_goals, extrapolate, latest_results, same_decode, summary_lines, table_lines
 from .units import read_lines, run_units, unit_id
 
 __all__ = [
     "Clock", "DEFAULT_EXTRA_VARIANTS", "DEFAULT_TOKENS", "EncoderClock", "GOALS", "QWEN2_VOCAB", "RECIPES", "SCHEMA",
     "assemble", "evaluate_goals", "extrapolate", "latest_results", "main", "parse_args", "plan_units", "read_lines", "run_units",
-    "summary_lines", "table_lines", "unit_id",
+    "same_decode", "summary_lines", "table_lines", "unit_id",
 ]

@@ -23,6 +23,34 @@ def latest_results(lines: List[Dict[str, Any]]) -> Dict[str, Dict[str, Any]]:
     return {**{k: v for k, v in progress.items() if k not in done}, **done}
 
 
+def same_decode(repeats: List[Dict[str, Dict[str, Any]]], t: int) -> Dict[str, Any]:
+    """The paired ratio at ``t`` tokens with each repeat's decode time pooled over its two runs.
+
+    Both variants decode the same tokens with the same LLM (the plugin runs once per scene, in the prefill:
+    ``encoder_calls`` is 1 per generate), so their decode times differ only by the machine's noise -- which, for a
+    memory-bound decode on a shared CPU, can exceed the plugin's prefill cost. Per repeat:
+    ``(P_w + D) / (P_u + D)`` with ``P`` each run's prefill and ``D`` the mean of the two runs' decode times.
+    Returns the spread of those ratios and the decode seconds per token of each variant.
+    """
+    from overhead_bench import spread
+
+    k = str(int(t))
+    ratios, per_tok_u, per_tok_w = [], [], []
+    for r in repeats:
+        u, w = r["unwrapped"], r["auto"]
+        pu, pw = u["prefill_s"], w["prefill_s"]
+        du, dw = u["tokens"][k]["time_s"] - pu, w["tokens"][k]["time_s"] - pw
+        d = 0.5 * (du + dw)
+        ratios.append((pw + d) / (pu + d))
+        if int(t) > 1:
+            per_tok_u.append(du / (int(t) - 1))
+            per_tok_w.append(dw / (int(t) - 1))
+    s = spread(ratios)
+    return {"ratio": s["median"], "iqr": [s["q1"], s["q3"]], "n": s["n"],
+            "decode_s_per_token": {"unwrapped": spread(per_tok_u)["median"], "wrapped": spread(per_tok_w)["median"]},
+            "method": "each repeat's decode time pooled over its unwrapped and wrapped runs (the same decode work)"}
+
+
 def extrapolate(repeats: List[Dict[str, Dict[str, Any]]], measured: int, target: int, f: float) -> Dict[str, Any]:
     """The ratio at ``target`` new tokens from runs of ``measured`` tokens: per run, prefill (time to the first token)
     + the run's own decode time per token x (target - 1); paired per repeat like the measured ratios.
@@ -93,6 +121,12 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
                                         "encoder_share": _r(row["encoder_share"]), "wall_ratio": _r(row["wall_ratio"]),
                                         "n": row["n"], "points": u["points"], "partial": partial,
                                         "from_unit": uid}
+                    if res.get("repeats"):
+                        pooled = same_decode(res["repeats"], int(t))
+                        enc["tokens"][t]["same_decode"] = {
+                            "ratio": _r(pooled["ratio"]), "iqr": [_r(x) for x in pooled["iqr"]], "n": pooled["n"],
+                            "decode_s_per_token": {k: _r(v) for k, v in pooled["decode_s_per_token"].items()},
+                            "method": pooled["method"]}
             if enc["peak_ratio"] is None:  # the shortest decode's unit (the units come sorted by token count)
                 enc.update(peak_ratio=_r(s["peak_ratio"]), rss_peak_ratio=_r(s["rss_peak_ratio"]),
                            prefill_ratio=_r(s["prefill_ratio"]), unwrapped_peak_bytes=s["unwrapped_peak_bytes"],
@@ -210,6 +244,12 @@ def table_lines(report: Dict[str, Any]) -> List[str]:
                          f"{_f(row['ratio'])}{_iqr(row['iqr'])} (n={row['n']}{', partial' if row['partial'] else ''}) | "
                          f"{_f(row['floor'])} (e={_f(row['encoder_share'], '{:.2f}')}) | {_f(row['wall_s'], '{:.0f}')} s wall | "
                          f"{_f(e.get('peak_ratio'))} |")
+            pooled = row.get("same_decode")
+            if pooled:
+                dec = pooled["decode_s_per_token"]
+                lines.append(f"| ... the same runs, each repeat's decode time pooled over its two runs (the same decode "
+                             f"work; decode {_f(dec['unwrapped'], '{:.3f}')} / {_f(dec['wrapped'], '{:.3f}')} s per token "
+                             f"unwrapped / wrapped) | {_f(pooled['ratio'])}{_iqr(pooled['iqr'])} | {_f(row['floor'])} | | |")
     for enc, by_t in report.get("infer_extrapolated", {}).items():
         for t, row in by_t.items():
             lines.append(f"| ... {t} new tokens, {enc}: *extrapolated* from the {row['extrapolated_from_tokens']}-token runs "
