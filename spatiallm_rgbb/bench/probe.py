@@ -232,6 +232,13 @@ class ProbeTraining:
             (:func:`spatiallm_rgbb.train.plugin_learning_rate` with ``host_lr``).
         code_init: ``RGBBConfig.code_init`` of the wrapped variants (None: the config's default).
         log_every: steps between the recorded ``W_code`` norm / code-share values (0: none).
+        train_code_stem: ``RGBBConfig.train_code_stem`` of the wrapped variants (None: the config's default).
+        encoder_state: a ``point_backbone`` state dict loaded into the seeded host before wrapping (a pretrained
+            encoder; None: the seeded random one).
+        freeze_encoder: ``requires_grad=False`` on every ``point_backbone`` parameter (SpatialLM's frozen-tower
+            recipes): only the head and the plugin train.
+        keep_model: the result also holds ``model`` (trained) and ``start_state`` (the ``point_backbone`` and
+            plugin state dicts, cloned, before the first step).
     """
 
     host_lr: float
@@ -239,6 +246,10 @@ class ProbeTraining:
     plugin_lr: Optional[float] = None
     code_init: Optional[str] = None
     log_every: int = 0
+    train_code_stem: Optional[bool] = None
+    encoder_state: Optional[Mapping[str, torch.Tensor]] = None
+    freeze_encoder: bool = False
+    keep_model: bool = False
 
     @classmethod
     def from_bench(cls, cfg: BenchConfig) -> "ProbeTraining":
@@ -248,10 +259,15 @@ class ProbeTraining:
         return cls(host_lr=lr, head_lr=lr, log_every=max(1, int(cfg.probe_steps) // 5))
 
 
-def _probe_model(variant: str, tokenizer, cfg: BenchConfig, seed: int, code_init: Optional[str] = None):
+def _probe_model(variant: str, tokenizer, cfg: BenchConfig, seed: int, code_init: Optional[str] = None,
+                 train_code_stem: Optional[bool] = None, encoder_state: Optional[Mapping[str, torch.Tensor]] = None):
     model = build_host("sonata", tokenizer, cfg, seed)
+    if encoder_state is not None:
+        model.point_backbone.load_state_dict(encoder_state)
     torch.manual_seed(seed + 200_003)
     start = {} if code_init is None else {"code_init": code_init}
+    if train_code_stem is not None:
+        start["train_code_stem"] = bool(train_code_stem)
     if variant in ("rgbb", "random_code"):
         wrap(model, RGBBConfig(use_shift=False, **start))
     elif variant == "rgbb_shift":
@@ -288,10 +304,14 @@ def train_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokeni
     """Train encoder (+ plugin) + linear read-out for one (variant, seed); per-token scores and labels on ``test``.
 
     ``training`` (default :meth:`ProbeTraining.from_bench`) sets the learning rates and the code start. With
-    ``training.log_every`` the result's ``code_usage`` lists ``{step, code_stem_norm, code_stem_share}``."""
+    ``training.log_every`` the result's ``code_usage`` lists ``{step, code_stem_norm, code_stem_share}``;
+    ``train_s`` / ``train_cpu_s``: wall / process CPU seconds of the training loop."""
     training = training or ProbeTraining.from_bench(cfg)
     torch.set_num_threads(int(cfg.threads))
-    model = _probe_model(variant, tokenizer, cfg, seed, training.code_init)
+    model = _probe_model(variant, tokenizer, cfg, seed, training.code_init, training.train_code_stem,
+                         training.encoder_state)
+    if training.freeze_encoder:
+        model.point_backbone.requires_grad_(False)
     capture = TokenCapture(model)
     ids = tokenizer("<|point_start|><|point_pad|><|point_end|>", add_special_tokens=False,
                     return_tensors="pt")["input_ids"]
@@ -304,7 +324,12 @@ def train_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokeni
     opt = _probe_optimizer(model, head, training)
     pos = np.array([[s["voxel"][t].mean() for t in PROBE_TARGETS] for s in train]).mean(axis=0)
     pos_weight = torch.tensor(np.clip((1 - pos) / np.maximum(pos, 1e-4), 1.0, 100.0), dtype=torch.float32)
-    t0 = time.perf_counter()
+    start_state = None
+    if training.keep_model:
+        start_state = {"point_backbone": {k: v.detach().clone() for k, v in model.point_backbone.state_dict().items()},
+                       "plugin": ({k: v.detach().clone() for k, v in get_plugin(model).state_dict().items()}
+                                  if is_wrapped(model) else {})}
+    t0, c0 = time.perf_counter(), time.process_time()
     model.train()
     losses, usage = [], []
     for step in range(int(cfg.probe_steps)):
@@ -320,7 +345,7 @@ def train_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokeni
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         losses.append(float(loss.detach()))
-    train_s = time.perf_counter() - t0
+    train_s, train_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     model.eval()
     per_scene = []
     with torch.no_grad():
@@ -332,8 +357,11 @@ def train_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokeni
         _tokens(model, capture, ids, train[0], variant)
         usage.append(_code_usage(model, int(cfg.probe_steps)))
     capture.remove()
-    return {"per_scene": per_scene, "train_s": train_s, "final_loss": float(np.mean(losses[-20:])) if losses else None,
-            "code_usage": usage}
+    out = {"per_scene": per_scene, "train_s": train_s, "train_cpu_s": train_cpu_s,
+           "final_loss": float(np.mean(losses[-20:])) if losses else None, "code_usage": usage}
+    if training.keep_model:
+        out.update(model=model, start_state=start_state)
+    return out
 
 
 def _code_usage(model, step: int) -> Dict[str, float]:
