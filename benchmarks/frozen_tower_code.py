@@ -8,7 +8,8 @@ through the whole frozen tower. This measures what that buys: per seed,
 1. ``pretrain``: the raw (unwrapped) host's encoder and a linear per-token read-out trained jointly (the mechanism
    probe's joint ``raw`` run, ``spatiallm_rgbb.bench.probe``) for ``--pretrain_steps`` at ``--host_lr``; its encoder
    state is kept (``OUT/runs/pretrain_seed<S>.pt``): the "pretrained" encoder;
-2. arms, each from that encoder state with every ``point_backbone`` parameter frozen and a fresh head trained for
+2. arms, each from that encoder state with every ``point_backbone`` parameter frozen (before the plugin is
+   attached, as SpatialLM's recipes freeze before training) and a fresh head trained for
    ``--steps`` at ``--head_lr`` (the plugin at ``--plugin_lr``); the code start is seeded identically across arms:
 
    * ``raw``: unwrapped;
@@ -16,7 +17,9 @@ through the whole frozen tower. This measures what that buys: per seed,
      ``train_code_stem`` False / True;
    * ``shift_code_fixed`` / ``shift_code_trained``: the shift on (tokens read after the shift hook, as the probe's
      ``rgbb_shift``), ``code_init="linear"``, ``train_code_stem`` False / True;
-   * ``code_zero_trained``: the old default, ``code_init="zero"``, trained, no shift.
+   * ``code_zero_trained``: the old default, ``code_init="zero"``, trained, no shift;
+   * ``code_auto`` / ``shift_code_auto``: ``train_code_stem="auto"`` (the package default since it exists):
+     beside the frozen encoder it should behave as ``*_fixed``.
 
 Per run: door / window / furniture AUC and AP on held-out scenes, CPU seconds per training step
 (``time.process_time``), the ``W_code`` norm and code share at the start and end, and how far ``W_code`` and the
@@ -46,7 +49,8 @@ from code_start import READING_P4, TARGETS, _scenes  # noqa: E402  (the code-sta
 # (arm, against): per-seed AUC differences reported (same seed: same pretrained encoder, same code start)
 PAIRS = (("code_trained", "code_fixed"), ("shift_code_trained", "shift_code_fixed"), ("code_fixed", "raw"),
          ("code_trained", "raw"), ("shift_code_fixed", "raw"), ("shift_code_trained", "raw"),
-         ("code_zero_trained", "raw"))
+         ("code_zero_trained", "raw"), ("code_auto", "code_fixed"),
+         ("shift_code_auto", "shift_code_fixed"))
 
 # arm: (probe variant, code_init, train_code_stem)
 ARMS = {
@@ -56,6 +60,8 @@ ARMS = {
     "shift_code_fixed": ("rgbb_shift", "linear", False),
     "shift_code_trained": ("rgbb_shift", "linear", True),
     "code_zero_trained": ("rgbb", "zero", True),
+    "code_auto": ("rgbb", "linear", "auto"),
+    "shift_code_auto": ("rgbb_shift", "linear", "auto"),
 }
 
 
@@ -278,7 +284,8 @@ def markdown(table: Dict[str, Any], meta: Dict[str, Any], pairs: Optional[Dict[s
              f"that encoder, frozen (no `point_backbone` parameter trains), and trains a fresh head for "
              f"{meta['steps']} steps (head lr {meta['head_lr']:g}; the plugin at {meta['plugin_lr']:g}). "
              "`code_*`: no shift; `shift_*`: the shift on, tokens read after it; `fixed` / `trained`: "
-             "`train_code_stem` False / True; code start `linear` (uniform ±1/sqrt(base + 3)) except "
+             "`train_code_stem` False / True, `auto`: \"auto\" (the package default); code start `linear` "
+             "(uniform ±1/sqrt(base + 3)) except "
              "`code_zero_trained` (`zero`, the old default).", "",
              "Cells: held-out per-token AUC, mean ± seed std. `s/step`: CPU seconds per training step "
              "(process time, one thread, shared machine) and its ratio to `raw`; `|W_code|`: start → end norm; "

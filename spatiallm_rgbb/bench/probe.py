@@ -232,11 +232,12 @@ class ProbeTraining:
             (:func:`spatiallm_rgbb.train.plugin_learning_rate` with ``host_lr``).
         code_init: ``RGBBConfig.code_init`` of the wrapped variants (None: the config's default).
         log_every: steps between the recorded ``W_code`` norm / code-share values (0: none).
-        train_code_stem: ``RGBBConfig.train_code_stem`` of the wrapped variants (None: the config's default).
+        train_code_stem: ``RGBBConfig.train_code_stem`` of the wrapped variants (True / False / "auto"; None: the
+            config's default).
         encoder_state: a ``point_backbone`` state dict loaded into the seeded host before wrapping (a pretrained
             encoder; None: the seeded random one).
-        freeze_encoder: ``requires_grad=False`` on every ``point_backbone`` parameter (SpatialLM's frozen-tower
-            recipes): only the head and the plugin train.
+        freeze_encoder: ``requires_grad=False`` on every ``point_backbone`` parameter before wrapping (SpatialLM's
+            frozen-tower recipes freeze, then the plugin is attached): only the head and the plugin train.
         keep_model: the result also holds ``model`` (trained) and ``start_state`` (the ``point_backbone`` and
             plugin state dicts, cloned, before the first step).
     """
@@ -246,7 +247,7 @@ class ProbeTraining:
     plugin_lr: Optional[float] = None
     code_init: Optional[str] = None
     log_every: int = 0
-    train_code_stem: Optional[bool] = None
+    train_code_stem: Optional[Any] = None
     encoder_state: Optional[Mapping[str, torch.Tensor]] = None
     freeze_encoder: bool = False
     keep_model: bool = False
@@ -260,14 +261,17 @@ class ProbeTraining:
 
 
 def _probe_model(variant: str, tokenizer, cfg: BenchConfig, seed: int, code_init: Optional[str] = None,
-                 train_code_stem: Optional[bool] = None, encoder_state: Optional[Mapping[str, torch.Tensor]] = None):
+                 train_code_stem: Optional[Any] = None, encoder_state: Optional[Mapping[str, torch.Tensor]] = None,
+                 freeze_encoder: bool = False):
     model = build_host("sonata", tokenizer, cfg, seed)
     if encoder_state is not None:
         model.point_backbone.load_state_dict(encoder_state)
+    if freeze_encoder:
+        model.point_backbone.requires_grad_(False)
     torch.manual_seed(seed + 200_003)
     start = {} if code_init is None else {"code_init": code_init}
     if train_code_stem is not None:
-        start["train_code_stem"] = bool(train_code_stem)
+        start["train_code_stem"] = train_code_stem
     if variant in ("rgbb", "random_code"):
         wrap(model, RGBBConfig(use_shift=False, **start))
     elif variant == "rgbb_shift":
@@ -309,9 +313,7 @@ def train_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokeni
     training = training or ProbeTraining.from_bench(cfg)
     torch.set_num_threads(int(cfg.threads))
     model = _probe_model(variant, tokenizer, cfg, seed, training.code_init, training.train_code_stem,
-                         training.encoder_state)
-    if training.freeze_encoder:
-        model.point_backbone.requires_grad_(False)
+                         training.encoder_state, training.freeze_encoder)
     capture = TokenCapture(model)
     ids = tokenizer("<|point_start|><|point_pad|><|point_end|>", add_special_tokens=False,
                     return_tensors="pt")["input_ids"]
