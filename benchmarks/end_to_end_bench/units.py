@@ -30,7 +30,7 @@ def unit_id(u: Dict[str, Any]) -> str:
         return f"infer/{u['encoder']}/{u['tokens']}"
     if u["kind"] == "cli":
         return f"cli/{u['encoder']}/{u['tokens']}"
-    return f"train/{u['encoder']}/{u['recipe']}"
+    return f"train/{u['encoder']}/{u['recipe']}/{u['points']}"  # one recipe may be measured at several sizes
 
 
 class _Deadline(Exception):
