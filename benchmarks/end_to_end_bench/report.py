@@ -101,6 +101,7 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
     cli: Dict[str, Any] = {}
     train: Dict[str, Any] = {}
     train_by_encoder: Dict[str, Dict[str, Any]] = {}
+    train_by_points: Dict[str, Dict[str, Dict[str, Any]]] = {}  # encoder -> recipe -> points -> row
     def order(item):
         u = item[1]["unit"]
         return (u["kind"], u["encoder"], int(u.get("tokens", 0)), u.get("recipe", ""))
@@ -153,7 +154,7 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
                                     "trainable": x["trainable"], "n": x["n"],
                                     "encoder_backward_s": _r(x["encoder_backward_s"], 2)}
                                 for v, x in s["variants"].items() if v != "auto"}}
-            train_by_encoder.setdefault(u["encoder"], {})[u["recipe"]] = row
+            train_by_points.setdefault(u["encoder"], {}).setdefault(u["recipe"], {})[str(u["points"])] = row
     extrapolated: Dict[str, Dict[str, Any]] = {}
     for uid, line in units.items():  # 1500 new tokens where only shorter answers were measured
         u, res = line["unit"], line["result"]
@@ -164,6 +165,8 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
             if f is not None:
                 extrapolated.setdefault(u["encoder"], {})["1500"] = extrapolate(res["repeats"], int(u["tokens"]), 1500, f)
     primary_enc = primary if primary in by_encoder else next(iter(by_encoder), None)
+    for enc, recipes in train_by_points.items():  # the headline row of a recipe: its smallest measured size
+        train_by_encoder[enc] = {r: by_n[min(by_n, key=int)] for r, by_n in recipes.items()}
     train = train_by_encoder.get(primary, next(iter(train_by_encoder.values()), {}))
     train = {r: train[r] for r in RECIPES if r in train}
     return {
@@ -175,6 +178,7 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
         "infer_command": cli,
         "train": train,
         "train_by_encoder": train_by_encoder,
+        "train_by_points": train_by_points,
         "unit_summaries": {uid: {"unit": line["unit"], "summary": line["result"]["summary"],
                                  "partial": bool(line["result"].get("partial") or (line["result"].get("stopped") and
                                                  line["result"]["summary"].get("n_repeats", 0) < line["unit"].get("repeats", 0))),
@@ -182,6 +186,17 @@ def assemble(lines: List[Dict[str, Any]], primary: str = "sonata") -> Dict[str, 
                                  "load_average_at_end": line["result"].get("load_average_at_end")}
                            for uid, line in sorted(units.items())},
     }
+
+
+def train_rows(report: Dict[str, Any]):
+    """``(encoder, recipe, row, size label)`` of every measured training unit (every point count of a recipe; the
+    label names the count where a recipe has several, e.g. ``" at 50k points"``)."""
+    by_points = report.get("train_by_points") or {e: {r: {str(row["points"]): row} for r, row in rs.items()}
+                                                  for e, rs in report["train_by_encoder"].items()}
+    for enc, recipes in by_points.items():
+        for recipe, by_n in recipes.items():
+            for n in sorted(by_n, key=int):
+                yield enc, recipe, by_n[n], (f" at {int(n) // 1000}k points" if len(by_n) > 1 else "")
 
 
 def evaluate_goals(report: Dict[str, Any], device: str) -> List[Dict[str, Any]]:
@@ -203,19 +218,21 @@ def evaluate_goals(report: Dict[str, Any], device: str) -> List[Dict[str, Any]]:
             elif row["floor"] is not None:
                 add(f"infer {enc} {t} tokens within 5% of floor", row["ratio"], g["infer_within_floor"] * row["floor"],
                     floor=row["floor"])
+                pooled = row.get("same_decode") or {}
+                add(f"infer {enc} {t} tokens, decode pooled, within 5% of floor", pooled.get("ratio"),
+                    g["infer_within_floor"] * row["floor"], floor=row["floor"])
         add(f"infer {enc} peak <= {g['peak']}", e.get("peak_ratio"), g["peak"])
-    for enc, recipes in report["train_by_encoder"].items():
-        for recipe, row in recipes.items():
-            rows = [("auto", row["step_ratio"], row["peak_ratio"])] + [
-                (v, x["step_ratio"], x["peak_ratio"]) for v, x in row["variants"].items()]
-            for v, step, peak in rows:
-                name = f"train {enc} {recipe}" + ("" if v == "auto" else f" [{v}]")
-                if cuda:
-                    add(f"{name} step <= {g['step']}", step, g["step"])
-                else:
-                    add(f"{name} step within 5% of floor", step, g["step_within_floor"] * row["step_floor"],
-                        floor=row["step_floor"])
-                add(f"{name} peak <= {g['peak']}", peak, g["peak"])
+    for enc, recipe, row, sized in train_rows(report):
+        rows = [("auto", row["step_ratio"], row["peak_ratio"])] + [
+            (v, x["step_ratio"], x["peak_ratio"]) for v, x in row["variants"].items()]
+        for v, step, peak in rows:
+            name = f"train {enc} {recipe}" + ("" if v == "auto" else f" [{v}]") + sized
+            if cuda:
+                add(f"{name} step <= {g['step']}", step, g["step"])
+            else:
+                add(f"{name} step within 5% of floor", step, g["step_within_floor"] * row["step_floor"],
+                    floor=row["step_floor"])
+            add(f"{name} peak <= {g['peak']}", peak, g["peak"])
     return out
 
 
@@ -260,18 +277,17 @@ def table_lines(report: Dict[str, Any]) -> List[str]:
                      f"{_f(c['model_load_wall_s'], '{:.0f}')} s unwrapped, {_f(c['wrapped_model_load_wall_s'], '{:.0f}')} s "
                      f"wrapped) | {_f(c['ratio'])}{_iqr(c['iqr'])} (n={c['n']}) | | "
                      f"{_f(c['per_scene_wall_s'], '{:.0f}')} s wall | |")
-    for enc, recipes in report["train_by_encoder"].items():
-        for recipe, row in recipes.items():
-            tr = row["trainable"] or {}
-            lines.append(f"| Trainer step, `{recipe}`, {enc}, {row['points'] // 1000}k points (plugin params trained: "
-                         f"{tr.get('plugin_trainable', 'n/a'):,}) | {_f(row['step_ratio'])}{_iqr(row['iqr'])} "
-                         f"(n={row['n']}{', partial' if row['partial'] else ''}) | {_f(row['step_floor'])} "
-                         f"(e={_f(row['encoder_share'], '{:.2f}')}) | {_f(row['unwrapped_step_s'], '{:.0f}')} s | "
-                         f"{_f(row['peak_ratio'])} |")
-            for v, x in row["variants"].items():
-                lines.append(f"| ... with {VARIANT_NAMES.get(v, v)} (plugin params trained: "
-                             f"{(x['trainable'] or {}).get('plugin_trainable', 'n/a'):,}) | {_f(x['step_ratio'])}"
-                             f"{_iqr(x['iqr'])} | {_f(row['step_floor'])} | | {_f(x['peak_ratio'])} |")
+    for enc, recipe, row, _ in train_rows(report):
+        tr = row["trainable"] or {}
+        lines.append(f"| Trainer step, `{recipe}`, {enc}, {row['points'] // 1000}k points (plugin params trained: "
+                     f"{tr.get('plugin_trainable', 'n/a'):,}) | {_f(row['step_ratio'])}{_iqr(row['iqr'])} "
+                     f"(n={row['n']}{', partial' if row['partial'] else ''}) | {_f(row['step_floor'])} "
+                     f"(e={_f(row['encoder_share'], '{:.2f}')}) | {_f(row['unwrapped_step_s'], '{:.0f}')} s | "
+                     f"{_f(row['peak_ratio'])} |")
+        for v, x in row["variants"].items():
+            lines.append(f"| ... with {VARIANT_NAMES.get(v, v)} (plugin params trained: "
+                         f"{(x['trainable'] or {}).get('plugin_trainable', 'n/a'):,}) | {_f(x['step_ratio'])}"
+                         f"{_iqr(x['iqr'])} | {_f(row['step_floor'])} | | {_f(x['peak_ratio'])} |")
     return lines
 
 
