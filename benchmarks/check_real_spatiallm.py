@@ -21,7 +21,8 @@ downloaded, and prints PASS / FAIL per check:
      argmax of the same forward
   6  unwrap() restores the state dict exactly, removes every hook and gives the unwrapped logits again
   7  SpatialLM's own freezing recipes (spatiallm.tuner.framework.adapter.init_adapter, substring match) leave
-     every rgbb.* parameter trainable
+     every rgbb.* parameter trainable; the plugin's flags re-applied after them fix the code columns exactly where
+     the recipe freezes the point encoder (train_code_stem="auto")
   8  prototype_passes="auto" picks "separate" for Sonata without flash attention ("batched" with flash); the max
      abs prototype difference batched vs separate is measured (shuffle_orders on, and off with each serialization
      order first, also on scenes with a small opening group); FAIL if auto picked batched and batched is not exact

@@ -36,7 +36,11 @@ def check_14_lora(c: Ctx) -> str:
     trainable = {n for n, p in named.items() if p.requires_grad}
     rgbb_names = {n for n in named if ".rgbb." in n}
     expect(lora and not in_backbone, f"LoRA on {len(lora)} tensors, {len(in_backbone)} outside the LLM")
-    expect(rgbb_names <= trainable, f"rgbb tensors frozen by apply_lora: {sorted(rgbb_names - trainable)[:3]}")
+    code_names = {n for n in rgbb_names if n.endswith("rgbb.code_stem.weight")}
+    # train_code_stem="auto": the code columns stay fixed beside the frozen point encoder, the rest trains
+    expect(rgbb_names - code_names <= trainable,
+           f"rgbb tensors frozen by apply_lora: {sorted(rgbb_names - code_names - trainable)[:3]}")
+    expect(code_names and not (code_names & trainable), f"code columns {sorted(code_names)} should stay fixed")
     # one optimiser step through real Sonata + spconv on the training path
     before = {n: p.detach().clone() for n, p in named.items()}
     opt = torch.optim.AdamW([p for p in peft_model.parameters() if p.requires_grad], lr=1e-2)

@@ -55,13 +55,23 @@ def check_7_freezing(c: Ctx) -> str:
         named = dict(c.host.named_parameters())
         rgbb = {n: p for n, p in named.items() if n.startswith("rgbb.")}
         frozen_rgbb = [n for n, p in rgbb.items() if not p.requires_grad]
+        expect(not frozen_rgbb, f"{flag}: SpatialLM's init_adapter froze {frozen_rgbb}")
+        # train_code_stem="auto": re-applying the plugin's flags after the host's freezing fixes the code columns
+        # exactly where the recipe freezes the point encoder (what `spatiallm-rgbb train` does: wrap after it)
+        c.rgbb.get_plugin(c.host).set_trainable(True, host=c.host)
+        code_trains = c.rgbb.get_plugin(c.host).code_stem.weight.requires_grad
+        expect(code_trains is ("point_backbone" not in expected),
+               f"{flag}: code columns requires_grad={code_trains} beside a point encoder that "
+               f"{'is frozen' if 'point_backbone' in expected else 'trains'}")
+        frozen_rgbb = [n for n, p in rgbb.items() if not p.requires_grad and n != "rgbb.code_stem.weight"]
         not_fp32 = [n for n, p in rgbb.items() if p.dtype != torch.float32]
         frozen = sum(not p.requires_grad for p in named.values())
         expect(rgbb, "no rgbb.* parameters in named_parameters()")
         expect(not frozen_rgbb, f"{flag} froze {frozen_rgbb}")
         expect(not not_fp32, f"{flag} left {not_fp32} outside float32")
         expect(frozen > 0, f"{flag} froze nothing (the recipe did not run?)")
-        rows.append(f"{flag}: {frozen} host tensors frozen, {len(rgbb)}/{len(rgbb)} rgbb trainable")
+        rows.append(f"{flag}: {frozen} host tensors frozen, {len(rgbb)}/{len(rgbb)} rgbb trainable after "
+                    f"init_adapter, code columns {'trained' if code_trains else 'fixed'} after set_trainable")
     return "; ".join(rows)
 
 
