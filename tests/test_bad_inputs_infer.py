@@ -278,7 +278,7 @@ def test_sigkill_during_output_writes_leaves_a_complete_layout_and_ctrl_c_no_tra
     proc = _start_writer(files, out, n, first=1 + 100_000 * len(delays))
     time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=300)  # generous: on a loaded 2-core machine 120 s was once too short
     assert proc.returncode == 130, err[-3000:]
     assert "interrupted" in err and "--skip_existing" in err and "Traceback" not in err, err[-3000:]
     assert _complete_layout(out, n)
