@@ -222,7 +222,8 @@ def test_skip_existing_continues_where_a_run_stopped(files, tmp_path, monkeypatc
 # test SIGKILLs each writer after a delay and keeps a copy of the output as the kill left it; the last writer gets
 # SIGINT (Ctrl-C) instead.
 _WRITER = r"""
-import itertools, os, sys, time
+import faulthandler, itertools, os, signal, sys, time
+faulthandler.register(signal.SIGUSR1)  # the test asks for every thread's stack if the writer does not exit
 import spatiallm_rgbb.infer as infer
 cloud, out, model_dir, n, first = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
 loaded = infer.loading.load_model(model_dir, dtype="float32", device="cpu")
@@ -278,7 +279,14 @@ def test_sigkill_during_output_writes_leaves_a_complete_layout_and_ctrl_c_no_tra
     proc = _start_writer(files, out, n, first=1 + 100_000 * len(delays))
     time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=300)  # generous: on a loaded 2-core machine 120 s was once too short
+    try:
+        _, err = proc.communicate(timeout=300)  # generous: on a loaded 2-core machine 120 s was once too short
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)  # faulthandler: where it is stuck
+        time.sleep(2)
+        proc.kill()
+        _, err = proc.communicate(timeout=60)
+        pytest.fail(f"the interrupted writer did not exit within 300 s; its stacks:\n{err[-6000:]}")
     assert proc.returncode == 130, err[-3000:]
     assert "interrupted" in err and "--skip_existing" in err and "Traceback" not in err, err[-3000:]
     assert _complete_layout(out, n)
