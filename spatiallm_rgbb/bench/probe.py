@@ -240,6 +240,8 @@ class ProbeTraining:
             frozen-tower recipes freeze, then the plugin is attached): only the head and the plugin train.
         keep_model: the result also holds ``model`` (trained) and ``start_state`` (the ``point_backbone`` and
             plugin state dicts, cloned, before the first step).
+        prototype_grad: ``RGBBConfig.prototype_grad`` of the wrapped variants ("auto" / "always" / "never": whether
+            the class-filtered passes run with autograd; None: the config's default).
     """
 
     host_lr: float
@@ -251,6 +253,7 @@ class ProbeTraining:
     encoder_state: Optional[Mapping[str, torch.Tensor]] = None
     freeze_encoder: bool = False
     keep_model: bool = False
+    prototype_grad: Optional[str] = None
 
     @classmethod
     def from_bench(cls, cfg: BenchConfig) -> "ProbeTraining":
@@ -262,7 +265,7 @@ class ProbeTraining:
 
 def _probe_model(variant: str, tokenizer, cfg: BenchConfig, seed: int, code_init: Optional[str] = None,
                  train_code_stem: Optional[Any] = None, encoder_state: Optional[Mapping[str, torch.Tensor]] = None,
-                 freeze_encoder: bool = False):
+                 freeze_encoder: bool = False, prototype_grad: Optional[str] = None):
     model = build_host("sonata", tokenizer, cfg, seed)
     if encoder_state is not None:
         model.point_backbone.load_state_dict(encoder_state)
@@ -272,6 +275,8 @@ def _probe_model(variant: str, tokenizer, cfg: BenchConfig, seed: int, code_init
     start = {} if code_init is None else {"code_init": code_init}
     if train_code_stem is not None:
         start["train_code_stem"] = train_code_stem
+    if prototype_grad is not None:
+        start["prototype_grad"] = prototype_grad
     if variant in ("rgbb", "random_code"):
         wrap(model, RGBBConfig(use_shift=False, **start))
     elif variant == "rgbb_shift":
@@ -313,7 +318,7 @@ def train_probe(variant: str, seed: int, train: Sequence, test: Sequence, tokeni
     training = training or ProbeTraining.from_bench(cfg)
     torch.set_num_threads(int(cfg.threads))
     model = _probe_model(variant, tokenizer, cfg, seed, training.code_init, training.train_code_stem,
-                         training.encoder_state, training.freeze_encoder)
+                         training.encoder_state, training.freeze_encoder, training.prototype_grad)
     capture = TokenCapture(model)
     ids = tokenizer("<|point_start|><|point_pad|><|point_end|>", add_special_tokens=False,
                     return_tensors="pt")["input_ids"]
