@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
+
+import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "prototype_grad_probe.py"
 
@@ -16,6 +19,20 @@ def _script():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+@pytest.fixture(autouse=True)
+def _fresh_scene_cache():
+    """The script shares ``code_start``'s module-level scene / tokenizer cache with the other scripts' tests in this
+    process: start and leave it empty so each test reads its own scenes and tokenizer."""
+    def clear():
+        mod = sys.modules.get("code_start")
+        if mod is not None:
+            mod._SCENES.clear()
+
+    clear()
+    yield
+    clear()
 
 
 def test_prototype_grad_probe_runs_the_filtered_passes_with_and_without_autograd(tmp_path):
