@@ -16,8 +16,8 @@ How the filtered passes run (``RGBBConfig.prototype_passes``):
 - ``"auto"`` (default): batched where the adapter says the encoder is batch-invariant, else separate.
 
 ``prototype_point_budget`` (opt-in approximate mode) keeps at most that many points per subset (a seeded
-random choice) for the filtered passes. ``prototype_grad``: ``"auto"`` runs the filtered passes without autograd
-when no backbone parameter requires grad (frozen point tower), ``"always"`` / ``"never"`` force it.
+random choice) for the filtered passes. ``prototype_grad``: ``"never"`` (default) runs the filtered passes without
+autograd, ``"auto"`` with autograd whenever some backbone parameter requires grad, ``"always"`` always.
 """
 
 from __future__ import annotations

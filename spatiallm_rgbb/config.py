@@ -166,9 +166,12 @@ class RGBBConfig:
                                            "call in one encoder call), 'separate' (one call per subset) or 'auto' "
                                            "(batched where the backbone adapter reports the encoder "
                                            "batch-invariant, so the prototypes are exact either way)", "live")
-    prototype_grad: PrototypeGrad = _f("auto", "'auto' (filtered passes without autograd when no backbone "
-                                       "parameter requires grad), 'always' or 'never'; without autograd the stem's "
-                                       "code columns learn from the main pass only", "live")
+    prototype_grad: PrototypeGrad = _f("never", "whether the class-filtered passes run with autograd: 'never' "
+                                       "(default: the prototypes enter the shift as constants; the encoder and the "
+                                       "stem's code columns learn from the main pass only; measured: full "
+                                       "fine-tune peak memory 1.000x instead of 1.19x, the same probe AUC), "
+                                       "'auto' (with autograd whenever some encoder parameter trains: the "
+                                       "prototypes' gradient also reaches the encoder) or 'always'", "live")
     prototype_point_budget: Optional[int] = _f(None, "opt-in approximate prototypes: at most this many points per "
                                                "group and scene enter the filtered passes (a seeded random "
                                                "choice); None (default) is exact", "live", check=">=1")

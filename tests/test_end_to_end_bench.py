@@ -56,7 +56,7 @@ def test_report_has_the_issue_keys(run):
     assert report["repeats"]["infer"] == 1 and report["repeats"]["train"] == 1
     assert report["machine"]["torch_threads"] == 1 and report["machine"]["load_average_at_start"]
     assert report["runs"][0]["load_average_at_end"] and report["runs"][0]["command"].startswith("python benchmarks/end_to_end.py")
-    assert report["defaults"]["rgbb_config"]["prototype_grad"] == "auto"  # the defaults, recorded
+    assert report["defaults"]["rgbb_config"]["prototype_grad"] == "never"  # the defaults, recorded
 
 
 def test_inference_rows_per_forced_length(run):
@@ -111,7 +111,7 @@ def test_training_rows_per_recipe(run):
     assert trained["trainable"]["plugin_trainable"] == trained["trainable"]["plugin_total"]
     assert trained["encoder_backward_s"] > 0.0  # the code's gradient back-propagates through the frozen encoder
     assert stem["encoder_backward_s"] == 0.0  # the defaults: nothing does
-    assert rows["full"]["variants"]["nograd"]["trainable"]["plugin_trainable"] == rows["full"]["trainable"]["plugin_trainable"]
+    assert rows["full"]["variants"]["protograd"]["trainable"]["plugin_trainable"] == rows["full"]["trainable"]["plugin_trainable"]
     assert rows["freeze_point_tower"]["optimizer_groups"]
 
 

@@ -18,10 +18,10 @@ QWEN2_VOCAB = 151_936
 DEFAULT_TOKENS = (600, 1500)
 DEFAULT_POINTS = 50_000
 #: training variants beside "unwrapped" and "auto" (the defaults) per recipe: the other exact paths of the issue.
-#: "nograd": prototype_grad="never" (the code's gradient through the main pass only, filtered passes without
-#: autograd); "codetrained": train_code_stem=True (the code columns trained through the frozen encoder: the
+#: "protograd": prototype_grad="auto" (the filtered passes with autograd while the encoder trains: the default
+#: before "never"); "codetrained": train_code_stem=True (the code columns trained through the frozen encoder: the
 #: default before train_code_stem="auto", which keeps them fixed beside a frozen encoder)
-DEFAULT_EXTRA_VARIANTS = {"full": ("nograd",), "freeze_point_tower": ("codetrained",),
+DEFAULT_EXTRA_VARIANTS = {"full": ("protograd",), "freeze_point_tower": ("codetrained",),
                           "train_proj_only": ("codetrained",)}
 #: the issue's goals (item 3): CPU ratios against their floor 1 + f * e, GPU ratios absolute
 GOALS = {

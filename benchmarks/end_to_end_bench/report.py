@@ -247,6 +247,7 @@ def _iqr(iqr) -> str:
 
 
 VARIANT_NAMES = {"nograd": "`prototype_grad=\"never\"`", "codefrozen": "`train_code_stem=False`",
+                 "protograd": "`prototype_grad=\"auto\"` (the filtered passes with autograd while the encoder trains)",
                  "codetrained": "`train_code_stem=True` (the code columns trained through the frozen encoder)"}
 
 

@@ -8,7 +8,7 @@ SCHEMA = "spatiallm_rgbb.benchmarks.overhead/1"
 HOSTS = ("tiny", "spatiallm1.1")
 ENCODERS = ("sonata", "utonia")
 OPS = ("prefill", "train_frozen", "train_full")
-EXACT_VARIANTS = ("unwrapped", "auto", "separate", "nograd", "codefrozen", "codetrained")
+EXACT_VARIANTS = ("unwrapped", "auto", "separate", "nograd", "protograd", "codefrozen", "codetrained")
 APPROX_PREFIX = "approx@"  # "approx@4096": prototype_point_budget=4096
 DEFAULT_POINTS = (10_000, 50_000, 100_000)
 DEFAULT_SCENE_SEED = 6  # synth scene with foreground fraction ~0.63-0.67 (2 rooms, 33 m^2)

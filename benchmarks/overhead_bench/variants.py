@@ -52,7 +52,8 @@ def check_variant(variant: str) -> str:
 
 def variant_config(variant: str):
     """The ``RGBBConfig`` of a wrapped variant: "auto" (the default), "separate" (one encoder call per group),
-    "nograd" (``prototype_grad="never"``: filtered passes without autograd even when the encoder trains),
+    "nograd" (``prototype_grad="never"``: filtered passes without autograd, now the default), "protograd"
+    (``prototype_grad="auto"``: with autograd while the encoder trains, the default before),
     "codefrozen" (``train_code_stem=False``: the stem's code columns always fixed; the default ``"auto"`` fixes them
     only beside a frozen encoder), "codetrained" (``train_code_stem=True``: trained even through a frozen encoder,
     the default before ``"auto"``),
@@ -68,6 +69,8 @@ def variant_config(variant: str):
         return RGBBConfig(prototype_passes="separate")
     if variant == "nograd":
         return RGBBConfig(prototype_grad="never")
+    if variant == "protograd":
+        return RGBBConfig(prototype_grad="auto")
     if variant.startswith(APPROX_PREFIX):
         return RGBBConfig(prototype_point_budget=int(variant[len(APPROX_PREFIX):]))
     raise ValueError(f"{variant!r} is not a wrapped variant")
