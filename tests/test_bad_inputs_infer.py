@@ -223,6 +223,9 @@ def test_skip_existing_continues_where_a_run_stopped(files, tmp_path, monkeypatc
 # SIGINT (Ctrl-C) instead.
 _WRITER = r"""
 import faulthandler, itertools, os, signal, sys, time
+# a process started in the background by a non-interactive shell inherits SIGINT ignored, and Python then leaves it
+# ignored: the Ctrl-C below would be lost (the writer loops on); restore Python's default handler
+signal.signal(signal.SIGINT, signal.default_int_handler)
 faulthandler.register(signal.SIGUSR1)  # the test asks for every thread's stack if the writer does not exit
 import spatiallm_rgbb.infer as infer
 cloud, out, model_dir, n, first = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
@@ -280,13 +283,13 @@ def test_sigkill_during_output_writes_leaves_a_complete_layout_and_ctrl_c_no_tra
     time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     try:
-        _, err = proc.communicate(timeout=300)  # generous: on a loaded 2-core machine 120 s was once too short
+        _, err = proc.communicate(timeout=120)
     except subprocess.TimeoutExpired:
         proc.send_signal(signal.SIGUSR1)  # faulthandler: where it is stuck
         time.sleep(2)
         proc.kill()
         _, err = proc.communicate(timeout=60)
-        pytest.fail(f"the interrupted writer did not exit within 300 s; its stacks:\n{err[-6000:]}")
+        pytest.fail(f"the interrupted writer did not exit within 120 s; its stacks:\n{err[-6000:]}")
     assert proc.returncode == 130, err[-3000:]
     assert "interrupted" in err and "--skip_existing" in err and "Traceback" not in err, err[-3000:]
     assert _complete_layout(out, n)
