@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Full fine-tune: does running the class-filtered passes without autograd cost quality? (no LLM)
 
-With the encoder training, ``RGBBConfig.prototype_grad="auto"`` (the default) runs the plugin's class-filtered
+With the encoder training, ``RGBBConfig.prototype_grad="auto"`` (the default until this measurement; now
+``"never"``) runs the plugin's class-filtered
 encoder passes (the ones that make the class prototypes) WITH autograd, so the prototypes' gradient reaches the
 encoder and the stem's code columns through them; ``"never"`` runs them under ``no_grad`` (the code's gradient
 flows through the main pass only), which is cheaper (step time, peak memory). This measures the quality side on
@@ -10,7 +11,8 @@ door / window / furniture trained together, ``reading`` scenes with invisible op
 is not in xyz, only the code carries it), per host lr and seed, arms:
 
 * ``raw``: the unwrapped host (the probe's ``raw`` variant);
-* ``shift_auto``: the package defaults (the probe's ``rgbb_shift``; tokens read after the shift hook);
+* ``shift_auto``: the probe's ``rgbb_shift`` (the package defaults, tokens read after the shift hook) with
+  ``prototype_grad="auto"``;
 * ``shift_never``: as ``shift_auto`` with ``prototype_grad="never"``;
 * ``noshift``: wrapped without the shift (the probe's ``rgbb``; no filtered passes at all), a reference.
 
@@ -42,7 +44,7 @@ from code_start import READING_P4, TARGETS, _scenes  # noqa: E402  (the code-sta
 # arm: (probe variant, prototype_grad)
 ARMS = {
     "raw": ("raw", None),
-    "shift_auto": ("rgbb_shift", None),
+    "shift_auto": ("rgbb_shift", "auto"),  # the default when these results were measured
     "shift_never": ("rgbb_shift", "never"),
     "noshift": ("rgbb", None),
 }
@@ -201,8 +203,9 @@ def markdown(table: Dict[str, Any], meta: Dict[str, Any], pairs: Dict[str, Any])
              "carries it); READING_P4 encoder sizes.", "",
              f"The joint mechanism probe: encoder + plugin + a linear per-token head trained together for "
              f"{meta['steps']} steps (AdamW, one scene per step), host lr as in the rows, plugin lr "
-             f"{meta['plugin_lr']:g}, head lr {meta['head_lr']:g}. Arms: `raw` (unwrapped), `shift_auto` (package "
-             "defaults, tokens read after the shift: the filtered passes run with autograd since the encoder trains), "
+             f"{meta['plugin_lr']:g}, head lr {meta['head_lr']:g}. Arms: `raw` (unwrapped), `shift_auto` (the "
+             "package defaults with `prototype_grad=\"auto\"`, tokens read after the shift: the filtered passes run "
+             "with autograd since the encoder trains), "
              "`shift_never` (the same with `prototype_grad=\"never\"`: filtered passes under no_grad), `noshift` "
              "(`use_shift=False`: code columns only, no filtered passes). Same seed: same encoder, code and head "
              "start in every arm.", "",
