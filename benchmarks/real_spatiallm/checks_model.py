@@ -162,6 +162,9 @@ def check_4_train(c: Ctx) -> str:
     c.set_eval()
     c.randomize_plugin(seed=7, scale=0.3)
     w = plugin.code_stem.weight
+    # the whole gradient, through the filtered passes too (the default prototype_grad="never" leaves the prototypes'
+    # dependence on W_code out of autograd, which a finite difference of the loss still sees)
+    grad_mode, plugin.config.prototype_grad = plugin.config.prototype_grad, "always"
     out = c.forward(c.pc_col, labels=c.labels, grad=True)
     out.loss.backward()
     g = w.grad.detach().clone()
@@ -173,6 +176,7 @@ def check_4_train(c: Ctx) -> str:
         down = _loss_with(c, w, w.detach() - eps * direction)
         fd = (up - down) / (2 * eps)
         results.append((eps, fd, abs(fd - gnorm) / max(gnorm, 1e-12)))
+    plugin.config.prototype_grad = grad_mode
     best = min(r[2] for r in results)
     c.numbers["check4"] = {"loss": float(loss.detach()), "terms": {k: (v.tolist() if torch.is_tensor(v) else v)
                                                            for k, v in terms.items()},
