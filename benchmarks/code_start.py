@@ -36,13 +36,43 @@ READING_P4 = {"stride": [2, 2, 2], "enc_depths": [1, 1, 1, 1], "enc_channels": [
 TARGETS = ("door", "window", "furniture")
 
 
-def _bench_config(args: argparse.Namespace):
+def _bench_config(args: argparse.Namespace, steps: Optional[int] = None):
+    """The probe's BenchConfig over the ``reading`` scenes of ``--data`` (``steps``: default ``--steps``)."""
     from spatiallm_rgbb.bench.config import BenchConfig
 
     return BenchConfig(out_dir=str(args.out), data_dir=str(args.data), n_scenes=args.scenes, scene_preset="reading",
                        scene_overrides={"invisible_openings": True}, point_overrides=READING_P4,
-                       probe_steps=args.steps, probe_train_scenes=args.train_scenes,
+                       probe_steps=args.steps if steps is None else steps, probe_train_scenes=args.train_scenes,
                        probe_test_scenes=args.test_scenes, threads=1)
+
+
+def add_data_arguments(ap: argparse.ArgumentParser, out: Path, steps_help: Optional[str] = None) -> None:
+    """The flags every joint-probe script over the ``reading`` scenes shares (this sweep, frozen_tower_code.py,
+    prototype_grad_probe.py): the data, the output folder, the budget, the head's lr, the code-usage interval."""
+    ap.add_argument("--data", type=Path, required=True, help="reading scene folder (invisible openings)")
+    ap.add_argument("--out", type=Path, default=out)
+    ap.add_argument("--generate", action="store_true", help="write the scene folder first if it is missing")
+    ap.add_argument("--scenes", type=int, default=240)
+    ap.add_argument("--steps", type=int, default=250, help=steps_help)
+    ap.add_argument("--head_lr", type=float, default=3e-3)
+    ap.add_argument("--train_scenes", type=int, default=60)
+    ap.add_argument("--test_scenes", type=int, default=30)
+    ap.add_argument("--log_every", type=int, default=50)
+
+
+def ensure_data(ap: argparse.ArgumentParser, args: argparse.Namespace, cfg) -> None:
+    """``--generate``: write the scene folder (``cfg``'s) if it is missing; refuse a ``--data`` without split.csv."""
+    if args.generate and not (args.data / "split.csv").is_file():
+        from spatiallm_rgbb.bench.prepare import prepare_data
+
+        prepare_data(cfg)
+    if not (args.data / "split.csv").is_file():
+        ap.error(f"--data {args.data}: no split.csv there (pass --generate to write the scenes)")
+
+
+def machine_line() -> str:
+    """The machine as the reports name it."""
+    return f"{platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}, shared load"
 
 
 def plan(args: argparse.Namespace) -> List[Dict[str, Any]]:
@@ -162,20 +192,12 @@ def markdown(table: Dict[str, Any], meta: Dict[str, Any]) -> str:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, required=True, help="reading scene folder (invisible openings)")
-    ap.add_argument("--out", type=Path, default=Path("docs/bench/evidence/code_start"))
-    ap.add_argument("--generate", action="store_true", help="write the scene folder first if it is missing")
-    ap.add_argument("--scenes", type=int, default=240)
-    ap.add_argument("--steps", type=int, default=250)
+    add_data_arguments(ap, Path("docs/bench/evidence/code_start"))
     ap.add_argument("--host_lrs", type=float, nargs="+", default=[3e-3, 1e-4, 1e-5])
     ap.add_argument("--inits", nargs="+", default=["zero", "matched", "linear"], choices=["zero", "matched", "linear"])
     ap.add_argument("--plugin_lrs", nargs="+", default=["shared", "1e-3"],
                     help="'shared' (the host's lr) or absolute learning rates of the plugin group")
-    ap.add_argument("--head_lr", type=float, default=3e-3)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--train_scenes", type=int, default=60)
-    ap.add_argument("--test_scenes", type=int, default=30)
-    ap.add_argument("--log_every", type=int, default=50)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--only", nargs="+", metavar="LR:ARM",
                     help="run only these cells of the grid, e.g. 1e-05:linear/1e-3 3e-3:raw (LR as printed, %%g)")
@@ -186,12 +208,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 float(p)
             except ValueError:
                 ap.error(f"--plugin_lrs: expected 'shared' or a number, got {p!r}")
-    if args.generate and not (args.data / "split.csv").is_file():
-        from spatiallm_rgbb.bench.prepare import prepare_data
-
-        prepare_data(_bench_config(args))
-    if not (args.data / "split.csv").is_file():
-        ap.error(f"--data {args.data}: no split.csv there (pass --generate to write the scenes)")
+    ensure_data(ap, args, _bench_config(args))
     t0 = time.perf_counter()
     runs = plan(args)
     jobs = [(args, r) for r in runs]
@@ -202,7 +219,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         results = [run_one(j) for j in jobs]
     table = summarize(results)
     meta = {"command": "python benchmarks/code_start.py " + " ".join(sys.argv[1:] if argv is None else argv),
-            "machine": f"{platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}, shared load",
+            "machine": machine_line(),
             "wall_s": time.perf_counter() - t0, "steps": args.steps, "head_lr": args.head_lr,
             "train_scenes": args.train_scenes, "test_scenes": args.test_scenes, "seeds": args.seeds}
     from spatiallm_rgbb.atomic_io import atomic_write_text

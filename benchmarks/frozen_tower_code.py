@@ -37,14 +37,14 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from code_start import READING_P4, TARGETS, _scenes  # noqa: E402  (the code-start sweep's data and host)
+from code_start import (TARGETS, _bench_config, _scenes, add_data_arguments, ensure_data,  # noqa: E402
+                        machine_line)  # the code-start sweep's data, host and flags
 
 # (arm, against): per-seed AUC differences reported (same seed: same pretrained encoder, same code start)
 PAIRS = (("code_trained", "code_fixed"), ("shift_code_trained", "shift_code_fixed"), ("code_fixed", "raw"),
@@ -63,15 +63,6 @@ ARMS = {
     "code_auto": ("rgbb", "linear", "auto"),
     "shift_code_auto": ("rgbb_shift", "linear", "auto"),
 }
-
-
-def _bench_config(args: argparse.Namespace, steps: int):
-    from spatiallm_rgbb.bench.config import BenchConfig
-
-    return BenchConfig(out_dir=str(args.out), data_dir=str(args.data), n_scenes=args.scenes, scene_preset="reading",
-                       scene_overrides={"invisible_openings": True}, point_overrides=READING_P4,
-                       probe_steps=steps, probe_train_scenes=args.train_scenes,
-                       probe_test_scenes=args.test_scenes, threads=1)
 
 
 def _write(path: Path, data: Dict[str, Any]) -> None:
@@ -330,30 +321,17 @@ def markdown(table: Dict[str, Any], meta: Dict[str, Any], pairs: Optional[Dict[s
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, required=True, help="reading scene folder (invisible openings)")
-    ap.add_argument("--out", type=Path, default=Path("docs/bench/evidence/frozen_tower"))
-    ap.add_argument("--generate", action="store_true", help="write the scene folder first if it is missing")
-    ap.add_argument("--scenes", type=int, default=240)
+    add_data_arguments(ap, Path("docs/bench/evidence/frozen_tower"), steps_help="training steps of each frozen-encoder arm")
     ap.add_argument("--pretrain_steps", type=int, default=250)
-    ap.add_argument("--steps", type=int, default=250, help="training steps of each frozen-encoder arm")
     ap.add_argument("--host_lr", type=float, default=3e-3, help="the pretraining run's encoder lr")
-    ap.add_argument("--head_lr", type=float, default=3e-3)
     ap.add_argument("--plugin_lr", type=float, default=1e-3)
     ap.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--train_scenes", type=int, default=60)
-    ap.add_argument("--test_scenes", type=int, default=30)
-    ap.add_argument("--log_every", type=int, default=50)
     ap.add_argument("--effect_scenes", type=int, default=10,
                     help="held-out scenes of the token code-effect reading (true vs all-black code)")
     ap.add_argument("--jobs", type=int, default=1, help="processes (one per seed)")
     args = ap.parse_args(argv)
-    if args.generate and not (args.data / "split.csv").is_file():
-        from spatiallm_rgbb.bench.prepare import prepare_data
-
-        prepare_data(_bench_config(args, args.steps))
-    if not (args.data / "split.csv").is_file():
-        ap.error(f"--data {args.data}: no split.csv there (pass --generate to write the scenes)")
+    ensure_data(ap, args, _bench_config(args, args.steps))
     t0 = time.perf_counter()
     jobs = [(args, s) for s in args.seeds]
     if args.jobs > 1:
@@ -364,7 +342,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     results = [r for rs in per_seed for r in rs]
     table, pairs = summarize(results), paired(results)
     meta = {"command": "python benchmarks/frozen_tower_code.py " + " ".join(sys.argv[1:] if argv is None else argv),
-            "machine": f"{platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}, shared load",
+            "machine": machine_line(),
             "wall_s": time.perf_counter() - t0, "steps": args.steps, "pretrain_steps": args.pretrain_steps,
             "host_lr": args.host_lr, "head_lr": args.head_lr, "plugin_lr": args.plugin_lr,
             "train_scenes": args.train_scenes, "test_scenes": args.test_scenes, "seeds": args.seeds}

@@ -31,15 +31,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from code_start import READING_P4, TARGETS, _scenes  # noqa: E402  (the code-start sweep's data and host)
+from code_start import (TARGETS, _bench_config, _scenes, add_data_arguments, ensure_data,  # noqa: E402
+                        machine_line)  # the code-start sweep's data, host and flags
 
 # arm: (probe variant, prototype_grad)
 ARMS = {
@@ -51,15 +50,6 @@ ARMS = {
 # (arm, against): per-seed AUC differences reported (same host lr and seed)
 PAIRS = (("shift_never", "shift_auto"), ("shift_auto", "raw"), ("shift_never", "raw"), ("noshift", "raw"),
          ("shift_auto", "noshift"))
-
-
-def _bench_config(args: argparse.Namespace):
-    from spatiallm_rgbb.bench.config import BenchConfig
-
-    return BenchConfig(out_dir=str(args.out), data_dir=str(args.data), n_scenes=args.scenes, scene_preset="reading",
-                       scene_overrides={"invisible_openings": True}, point_overrides=READING_P4,
-                       probe_steps=args.steps, probe_train_scenes=args.train_scenes,
-                       probe_test_scenes=args.test_scenes, threads=1)
 
 
 def _write(path: Path, data: Dict[str, Any]) -> None:
@@ -247,33 +237,20 @@ def markdown(table: Dict[str, Any], meta: Dict[str, Any], pairs: Dict[str, Any])
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, required=True, help="reading scene folder (invisible openings)")
-    ap.add_argument("--out", type=Path, default=Path("docs/bench/evidence/prototype_grad"))
-    ap.add_argument("--generate", action="store_true", help="write the scene folder first if it is missing")
-    ap.add_argument("--scenes", type=int, default=240)
-    ap.add_argument("--steps", type=int, default=250)
+    add_data_arguments(ap, Path("docs/bench/evidence/prototype_grad"))
     ap.add_argument("--host_lrs", type=float, nargs="+", default=[3e-3, 1e-5],
                     help="encoder lrs: the bench's 3e-3 and SpatialLM's full fine-tune 1e-5")
-    ap.add_argument("--head_lr", type=float, default=3e-3)
     ap.add_argument("--plugin_lr", type=float, default=1e-3, help="the plugin group's lr (RGBBConfig.plugin_lr)")
     ap.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--train_scenes", type=int, default=60)
-    ap.add_argument("--test_scenes", type=int, default=30)
-    ap.add_argument("--log_every", type=int, default=50)
     ap.add_argument("--note", default="", help="a line appended to the report")
     args = ap.parse_args(argv)
-    if args.generate and not (args.data / "split.csv").is_file():
-        from spatiallm_rgbb.bench.prepare import prepare_data
-
-        prepare_data(_bench_config(args))
-    if not (args.data / "split.csv").is_file():
-        ap.error(f"--data {args.data}: no split.csv there (pass --generate to write the scenes)")
+    ensure_data(ap, args, _bench_config(args))
     t0 = time.perf_counter()
     results = [run_one(args, lr, arm, seed) for lr in args.host_lrs for seed in args.seeds for arm in args.arms]
     table, pairs = summarize(results), paired(results)
     meta = {"command": "python benchmarks/prototype_grad_probe.py " + " ".join(sys.argv[1:] if argv is None else argv),
-            "machine": f"{platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}, shared load",
+            "machine": machine_line(),
             "wall_s": time.perf_counter() - t0, "steps": args.steps, "host_lrs": args.host_lrs,
             "head_lr": args.head_lr, "plugin_lr": args.plugin_lr, "train_scenes": args.train_scenes,
             "test_scenes": args.test_scenes, "seeds": args.seeds, "arms": args.arms, "note": args.note}

@@ -100,7 +100,7 @@ class BackboneCallHook(ModelHook):
             return True
         if encoder_trains(module):
             return True
-        if not getattr(plugin, "_warned_code_detached", False):
+        if not plugin._warned_code_detached:
             plugin._warned_code_detached = True
             warnings.warn(
                 "RGBBConfig.train_code_stem='auto': the point encoder has no trainable parameter, so the stem's code "

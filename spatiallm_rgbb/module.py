@@ -65,6 +65,7 @@ class RGBBAdapterModule(nn.Module):
         self.hooks = HookRuntime()
         self._host_weights: List[tuple] = []  # (name, weakref to the parameter, its version counter at wrap)
         self._warned_host_changed = False
+        self._warned_code_detached = False  # train_code_stem="auto" with an encoder frozen after wrap (feature hook)
 
     def remember_host_weights(self, host: nn.Module) -> None:
         """Note the in-place version counter of every host parameter (``wrap`` calls it once the adapter is loaded).
